@@ -1,0 +1,38 @@
+# egp_jax: every target that runs Python depends on `setup`, which (re)builds .venv from
+# requirements.txt when it is missing or older than requirements.txt.
+PY := .venv/bin/python
+DATA ?= data/synth
+RUN ?= runs/synth
+SPLIT ?= val_unseen
+CONFIG ?= synth
+
+.PHONY: setup test train eval data bench clean-venv
+
+setup: .venv/.stamp
+
+.venv/.stamp: requirements.txt pyproject.toml
+	@test -x $(PY) || python3 -m venv .venv
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -r requirements.txt
+	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
+	@touch $@
+
+# pytest exits 5 when it collects no test; that is a failure here, as any non-zero code is.
+test: setup
+	$(PY) -m pytest -q tests; rc=$$?; \
+	  if [ $$rc -eq 5 ]; then echo "make test: no tests were collected" >&2; fi; exit $$rc
+
+data: setup
+	$(PY) -m egp_jax data synth --out $(DATA)
+
+train: setup
+	$(PY) -m egp_jax train --config $(CONFIG) --data $(DATA) --run $(RUN)
+
+eval: setup
+	$(PY) -m egp_jax eval --run $(RUN) --split $(SPLIT)
+
+bench: setup
+	$(PY) -m experiments.bench.run --out runs/bench
+
+clean-venv:
+	rm -rf .venv
