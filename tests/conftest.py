@@ -16,7 +16,7 @@ SHARED_DATA = pathlib.Path(os.environ.get("EGP_SHARED_DATA", REPO.parent / "shar
 
 @pytest.fixture(scope="session")
 def shared_data() -> pathlib.Path:
-  """The real R2R data beside the project; tests that need it skip with a reason when absent."""
-  if not (SHARED_DATA / "connectivity").is_dir():
-    pytest.skip(f"real R2R data not found at {SHARED_DATA} (set EGP_SHARED_DATA)")
-  return SHARED_DATA
+    """The real R2R data beside the project; tests that need it skip with a reason when absent."""
+    if not (SHARED_DATA / "connectivity").is_dir():
+        pytest.skip(f"real R2R data not found at {SHARED_DATA} (set EGP_SHARED_DATA)")
+    return SHARED_DATA
