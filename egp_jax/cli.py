@@ -1,0 +1,173 @@
+"""The `egp` / `python -m egp_jax` command line: parse flags, call one library function.
+
+Commands:
+  data synth    generate the embedded benchmark        data stats   dataset statistics
+  score         score a submission file                r4r          build R4R from R2R
+  agent         roll out a reference agent             train        train a model
+  eval          evaluate a checkpoint                  viz          draw evolving graphs
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _cmd_data_synth(args):
+    from egp_jax import synth
+
+    manifest = synth.generate(
+        args.out, seed=args.seed, size=args.size, feature_size=args.feature_size, write_tsv=args.tsv,
+        progress=not args.quiet,
+    )
+    print(json.dumps(manifest.get("counts", manifest), indent=2, sort_keys=True))
+
+
+def _cmd_data_stats(args):
+    from egp_jax import data_stats
+
+    stats = data_stats.compute_stats(args.dir)
+    other = data_stats.compute_stats(args.compare) if args.compare else None
+    if args.json:
+        print(json.dumps({"stats": stats, "compare": other}, indent=2, sort_keys=True, default=float))
+    else:
+        print(data_stats.format_stats(stats, other))
+
+
+def _cmd_score(args):
+    from egp_jax import scoring
+
+    summary = scoring.score_cli(args.connectivity, args.episodes, args.trajectories, args.per_episode)
+    print(json.dumps(summary, sort_keys=True))
+
+
+def _cmd_r4r(args):
+    from egp_jax import r4r
+
+    print(json.dumps(r4r.r4r_cli(args.connectivity, args.r2r, args.out), sort_keys=True))
+
+
+def _cmd_agent(args):
+    from egp_jax import evaluate
+
+    summary = evaluate.run_reference_agent(
+        args.kind, data_dir=args.data, split=args.split, out=args.out, seed=args.seed,
+        batch_size=args.batch_size, dataset=args.dataset, connectivity_dir=args.connectivity,
+    )
+    print(json.dumps(summary, sort_keys=True))
+
+
+def _cmd_train(args):
+    from egp_jax import config as config_lib
+    from egp_jax import train
+    from experiments import configs
+
+    cfg = configs.get(args.config)
+    sets = list(args.set or [])
+    if args.data:
+        sets.append(f"data.data_dir={args.data}")
+    if args.iterations is not None:
+        sets.append(f"num_iterations={args.iterations}")
+    if args.devices is not None:
+        sets.append(f"devices={args.devices}")
+    cfg = config_lib.override(cfg, sets)
+    train.train(cfg, run_dir=args.run, resume=args.resume, generate_data=not args.no_generate)
+
+
+def _cmd_eval(args):
+    from egp_jax import evaluate
+
+    evaluate.evaluate_run(
+        args.run, splits=args.split, checkpoint=args.checkpoint, out_dir=args.out, devices=args.devices,
+    )
+
+
+def _cmd_viz(args):
+    from egp_jax import viz
+
+    paths = viz.visualize_run(args.run, split=args.split, num_episodes=args.episodes, out_dir=args.out)
+    for p in paths:
+        print(p)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="egp", description="The Evolving Graphical Planner in JAX.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    data = sub.add_parser("data", help="generate or describe navigation data").add_subparsers(dest="data_command", required=True)
+    p = data.add_parser("synth", help="generate the embedded procedural benchmark")
+    p.add_argument("--out", required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", default="default", help="small | default | large")
+    p.add_argument("--feature-size", type=int, default=None)
+    p.add_argument("--tsv", action="store_true", help="also write features in the ResNet TSV format")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(fn=_cmd_data_synth)
+    p = data.add_parser("stats", help="statistics of a data directory (real or generated)")
+    p.add_argument("dir")
+    p.add_argument("--compare", default=None, help="a second data directory shown side by side")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(fn=_cmd_data_stats)
+
+    p = sub.add_parser("score", help="score a submission file as the official R2R evaluation")
+    p.add_argument("--connectivity", required=True)
+    p.add_argument("--episodes", required=True)
+    p.add_argument("--trajectories", required=True)
+    p.add_argument("--per-episode", default=None)
+    p.set_defaults(fn=_cmd_score)
+
+    p = sub.add_parser("r4r", help="build R4R paths from an R2R split")
+    p.add_argument("--connectivity", required=True)
+    p.add_argument("--r2r", required=True)
+    p.add_argument("--out", required=True)
+    p.set_defaults(fn=_cmd_r4r)
+
+    p = sub.add_parser("agent", help="roll out a reference agent and write a submission")
+    p.add_argument("--kind", required=True, choices=["stop", "random", "shortest", "blind"])
+    p.add_argument("--split", default="val_unseen")
+    p.add_argument("--data", default="data/synth", help="data dir with connectivity/ and R2R/")
+    p.add_argument("--connectivity", default=None, help="default: <data>/connectivity")
+    p.add_argument("--dataset", default="R2R", help="R2R or R4R file prefix")
+    p.add_argument("--out", required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch-size", type=int, default=256)
+    p.set_defaults(fn=_cmd_agent)
+
+    p = sub.add_parser("train", help="train a model")
+    p.add_argument("--config", default="synth")
+    p.add_argument("--data", default=None, help="override data.data_dir")
+    p.add_argument("--run", default=None, help="run folder (default runs/<config name>)")
+    p.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
+    p.add_argument("--iterations", type=int, default=None)
+    p.add_argument("--devices", type=int, default=None, help="data-parallel devices (0 = all)")
+    p.add_argument("--no-generate", action="store_true", help="fail instead of generating missing synth data")
+    p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override any config field")
+    p.set_defaults(fn=_cmd_train)
+
+    p = sub.add_parser("eval", help="evaluate a run's checkpoint on whole splits")
+    p.add_argument("--run", required=True)
+    p.add_argument("--split", action="append", default=None, help="repeatable; default val_seen and val_unseen")
+    p.add_argument("--checkpoint", default="best", help="best | latest | a step number")
+    p.add_argument("--out", default=None)
+    p.add_argument("--devices", type=int, default=None)
+    p.set_defaults(fn=_cmd_eval)
+
+    p = sub.add_parser("viz", help="draw how the graph evolved in a few episodes")
+    p.add_argument("--run", required=True)
+    p.add_argument("--split", default="val_unseen")
+    p.add_argument("--episodes", type=int, default=4)
+    p.add_argument("--out", default=None)
+    p.set_defaults(fn=_cmd_viz)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from egp_jax.errors import DataError
+
+    args = build_parser().parse_args(argv)
+    try:
+        args.fn(args)
+    except (DataError, ValueError, FileNotFoundError) as err:
+        print(f"egp {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    return 0
