@@ -14,7 +14,7 @@ setup: .venv/.stamp
 	@test -x $(PY) || python3 -m venv .venv
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -r requirements.txt
-	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
+	$(PY) -m pip install -q --no-deps -e .
 	@touch $@
 
 # pytest exits 5 when it collects no test; that is a failure here, as any non-zero code is.

@@ -1,0 +1,334 @@
+"""The EGP (and local-agent) rollout: one jitted `lax.scan` over decisions per episode.
+
+Per decision (`decision_step`, a named top-level function):
+
+1. observe the current viewpoint; one decoder step gives h_t, the attended instruction and the
+   local logits over the candidates;
+2. the current node is visited (its embedding becomes the location embedding) and the graph is
+   expanded with the top-K candidates by local confidence (`egp_jax.graph`);
+3. the policy scores the valid actions: the planner over the graph for `PolicyKind.EGP`
+   (frontier nodes, and the current node meaning STOP), or the local logits for
+   `PolicyKind.LOCAL` (the current viewpoint's candidates, and STOP);
+4. the supervision target is computed (`egp_jax.supervision`), an action is sampled (training,
+   student forcing) or taken greedily (evaluation);
+5. a graph jump walks the shortest known route to the chosen node (`walk_route`): every hop is
+   a simulator step, is recorded in the trajectory and, unless it is the last hop or the config
+   turns it off, updates the decoder's hidden state with that hop's observation.
+
+A finished episode is a no-op. Nothing inside touches Python objects; viewpoint names are
+mapped back only when trajectories are written out (`egp_jax.trajectory.to_submission`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from egp_jax import graph as graph_lib
+from egp_jax import simulator, supervision
+from egp_jax import trajectory as trajectory_lib
+from egp_jax.agent import Agent, AgentConfig, DecoderOutput, DecoderState, PolicyKind
+from egp_jax.episodes import EpisodeBatch
+from egp_jax.graph import PlannerGraph
+from egp_jax.masking import masked_log_softmax
+from egp_jax.simulator import Observation, SimState
+from egp_jax.supervision import DtwRow, Supervision, TargetInputs
+from egp_jax.trajectory import Trajectory
+from egp_jax.world import SimParams
+
+Params = Any
+NEG = -1.0e9  # logit of an invalid action: finite, so masked log-softmax never meets inf - inf
+
+
+class Mode(enum.Enum):
+    SAMPLE = "sample"  # student forcing: sample from the policy
+    ARGMAX = "argmax"  # evaluation: the most likely action
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+    """Static sizes and switches of a rollout.
+
+    `max_nodes`/`max_edges` default to `graph.default_capacity(max_decisions, 13, top_k)`, which
+    no R2R episode can overflow; `max_route_hops` bounds a graph jump's hops (a route runs through
+    visited nodes only, so `max_decisions + 1` hops always suffice: intermediates are distinct
+    visited nodes).
+    """
+
+    max_decisions: int = 10
+    top_k: int = 16
+    max_nodes: int | None = None
+    max_edges: int | None = None
+    max_route_hops: int | None = None
+    update_along_route: bool = True
+    supervision: Supervision = Supervision.GRAPH_NDTW
+
+    @property
+    def capacity(self) -> tuple[int, int]:
+        nodes, edges = graph_lib.default_capacity(self.max_decisions, 13, self.top_k)
+        return (self.max_nodes or nodes, self.max_edges or edges)
+
+    @property
+    def route_hops(self) -> int:
+        return self.max_route_hops or self.max_decisions + 1
+
+    @property
+    def max_trajectory_len(self) -> int:
+        return 1 + self.max_decisions * self.route_hops
+
+
+@struct.dataclass
+class DecisionRecord:
+    """What one decision emits (unbatched); stacked over decisions by the scan."""
+
+    logits: jax.Array  # [N] float32, NEG on invalid actions
+    action_mask: jax.Array  # [N] bool
+    action: jax.Array  # [] int32 chosen slot
+    target: jax.Array  # [] int32 supervision slot
+    active: jax.Array  # [] bool the episode was still running (the loss counts it)
+    stop: jax.Array  # [] bool the action was STOP
+    num_nodes: jax.Array  # [] int32 graph nodes after expansion
+    route_hops: jax.Array  # [] int32 hops walked for this action
+
+
+class EpisodeCarry(NamedTuple):
+    """The scan carry of one episode."""
+
+    sim_state: SimState
+    decoder: DecoderState
+    graph: PlannerGraph
+    trajectory: Trajectory
+    dtw_row: DtwRow
+    key: jax.Array
+
+
+@struct.dataclass
+class RolloutOutput:
+    """A batch of rollouts. B episodes, T decisions, N node slots, H trajectory entries."""
+
+    trajectory: Trajectory  # fields [B, H]
+    logits: jax.Array  # [B, T, N] float32
+    action_mask: jax.Array  # [B, T, N] bool
+    action: jax.Array  # [B, T] int32
+    target: jax.Array  # [B, T] int32
+    active: jax.Array  # [B, T] bool
+    stop: jax.Array  # [B, T] bool
+    num_nodes: jax.Array  # [B, T] int32
+    route_hops: jax.Array  # [B, T] int32
+    graph_overflow: jax.Array  # [B] bool
+    num_dropped: jax.Array  # [B] int32 graph nodes/edges that did not fit
+    stopped: jax.Array  # [B] bool ended by STOP (not by running out of decisions)
+    num_invalid_steps: jax.Array  # [B] int32 simulator steps refused (must be 0)
+
+
+class _Context(NamedTuple):
+    """Per-episode constants closed over by the scanned bodies."""
+
+    agent: Agent
+    params: Params
+    config: RolloutConfig
+    sim_params: SimParams
+    episode: EpisodeBatch
+    text: jax.Array  # [L, H] instruction encoding
+    mode: Mode
+
+
+def candidate_inputs(obs: Observation) -> jax.Array:
+    """[D, F + 128] view feature ++ direction feature of each candidate."""
+    return jnp.concatenate([obs.candidate_features, obs.candidate_angles], axis=-1)
+
+
+def _select(pred: jax.Array, on_true, on_false):
+    return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
+
+
+def _decode(ctx: _Context, state: DecoderState, obs: Observation) -> tuple[DecoderState, DecoderOutput]:
+    return ctx.agent.apply(
+        {"params": ctx.params}, state, ctx.text, ctx.episode.token_mask, candidate_inputs(obs),
+        obs.candidate_mask, method=Agent.decode,
+    )
+
+
+def _node_embeddings(ctx: _Context, obs: Observation, out: DecoderOutput):
+    panorama = jnp.mean(obs.view_features, axis=0)  # [F]
+    location_inputs = jnp.concatenate([panorama, out.visual_context, out.h])
+    return ctx.agent.apply(
+        {"params": ctx.params}, location_inputs, candidate_inputs(obs), method=Agent.embed_nodes
+    )
+
+
+def walk_route(ctx: _Context, carry: EpisodeCarry, hops: jax.Array, hop_mask: jax.Array) -> EpisodeCarry:
+    """Walks node slots `hops` (masked) hop by hop in the simulator.
+
+    Every hop is recorded; intermediate hops update the decoder with their observation (when
+    `update_along_route`), and the last hop's feature becomes the decoder's previous action.
+    """
+    graph = carry.graph
+
+    def hop(c: EpisodeCarry, inputs):
+        slot, real, is_last = inputs
+        obs = simulator.observe(ctx.sim_params, c.sim_state)
+        target_vp = graph.viewpoint[slot]
+        k = jnp.argmax(obs.candidate_mask & (obs.candidates == target_vp))
+        action_feature = candidate_inputs(obs)[k]
+        sim_state = simulator.step(ctx.sim_params, c.sim_state, target_vp)
+        traj = trajectory_lib.append(c.trajectory, sim_state)
+        dtw_row = supervision.dtw_extend(
+            c.dtw_row, ctx.sim_params.distances[sim_state.scan, sim_state.viewpoint, ctx.episode.path],
+            ctx.episode.path_mask,
+        )
+        decoder = c.decoder.replace(prev_action=action_feature)
+        if ctx.config.update_along_route:
+            updated, _ = _decode(ctx, decoder, simulator.observe(ctx.sim_params, sim_state))
+            decoder = _select(is_last, decoder, updated.replace(prev_action=action_feature))
+        new = c._replace(sim_state=sim_state, decoder=decoder, trajectory=traj, dtw_row=dtw_row)
+        return _select(real, new, c), None
+
+    is_last = hop_mask & ~jnp.concatenate([hop_mask[1:], jnp.zeros((1,), bool)])
+    carry, _ = jax.lax.scan(hop, carry, (hops, hop_mask, is_last))
+    return carry
+
+
+def decision_step(ctx: _Context, carry: EpisodeCarry, step: jax.Array) -> tuple[EpisodeCarry, DecisionRecord]:
+    """One decision of one episode (see the module docstring); a no-op once the episode ended."""
+    cfg = ctx.config
+    sim_state, graph = carry.sim_state, carry.graph
+    obs = simulator.observe(ctx.sim_params, sim_state)
+    decoder, out = _decode(ctx, carry.decoder, obs)
+    location, candidates = _node_embeddings(ctx, obs, out)
+
+    here, _ = graph_lib.find_slot(graph, sim_state.viewpoint)
+    graph = graph_lib.visit(graph, here, location)
+    top_k = cfg.top_k if ctx.agent.config.policy is PolicyKind.EGP else obs.candidates.shape[0]
+    graph = graph_lib.expand(
+        graph, obs.candidates, obs.candidate_mask, candidates, obs.candidate_angles,
+        obs.candidate_distance, out.local_logits, top_k, step,
+    )
+    current = graph.current
+    n = graph.max_nodes
+    slots = jnp.arange(n)
+
+    if ctx.agent.config.policy is PolicyKind.EGP:
+        plan = ctx.agent.apply(
+            {"params": ctx.params}, graph, jnp.concatenate([out.h, out.text_context]), method=Agent.plan
+        )
+        action_mask = plan.action_mask
+        logits = jnp.where(action_mask, plan.logits, NEG)
+    else:
+        cand_slot, found = jax.vmap(lambda vp: graph_lib.find_slot(graph, vp))(obs.candidates)
+        found = found & obs.candidate_mask
+        at = jnp.where(found, cand_slot, n)  # unfound candidates scatter out of range: dropped
+        logits = jnp.full((n,), NEG).at[at].set(out.local_logits, mode="drop").at[current].set(out.stop_logit)
+        action_mask = jnp.zeros((n,), bool).at[at].set(True, mode="drop").at[current].set(True)
+
+    routes, route_masks = jax.vmap(lambda t: graph_lib.route(graph, current, t, cfg.route_hops))(slots)
+    route_vps = graph.viewpoint[routes]
+    inputs = TargetInputs(
+        action_mask=action_mask, current=current, node_viewpoint=graph.viewpoint,
+        route_distance=graph.route_distance[current], route_viewpoints=route_vps, route_mask=route_masks,
+        distances=ctx.sim_params.distances[sim_state.scan], path=ctx.episode.path,
+        path_mask=ctx.episode.path_mask, goal=ctx.episode.goal, dtw_row=carry.dtw_row,
+    )
+    target = jnp.where(ctx.episode.has_reference, supervision.target(cfg.supervision, inputs), current)
+
+    key, sample_key = jax.random.split(carry.key)
+    if ctx.mode is Mode.SAMPLE:
+        action = jax.random.categorical(sample_key, jax.lax.stop_gradient(logits)).astype(jnp.int32)
+    else:
+        action = jnp.argmax(logits).astype(jnp.int32)
+    stop = action == current
+
+    moved = carry._replace(decoder=decoder, graph=graph, key=key)
+    walked = walk_route(ctx, moved, routes[action], route_masks[action] & (action != current))
+    stopped = moved._replace(sim_state=simulator.end(sim_state))
+    new = _select(stop, stopped, walked)
+    # The decision budget is spent: the episode ends where it stands.
+    new = new._replace(sim_state=_select(step == cfg.max_decisions - 1, simulator.end(new.sim_state), new.sim_state))
+
+    active = ~sim_state.ended
+    record = DecisionRecord(
+        logits=logits, action_mask=action_mask, action=action, target=target, active=active,
+        stop=stop & active, num_nodes=jnp.sum(graph.node_mask.astype(jnp.int32)),
+        route_hops=jnp.where(stop | ~active, 0, jnp.sum(route_masks[action].astype(jnp.int32))),
+    )
+    return _select(active, new, carry._replace(key=key)), record
+
+
+def rollout_episode(
+    agent: Agent, params: Params, config: RolloutConfig, sim_params: SimParams,
+    episode: EpisodeBatch, key: jax.Array, mode: Mode,
+) -> tuple[EpisodeCarry, DecisionRecord]:
+    """Runs one episode (unbatched); returns the final carry and the stacked decision records."""
+    text, h0, c0 = agent.apply({"params": params}, episode.tokens, episode.token_mask, method=Agent.encode)
+    feature_size = sim_params.feature_size + simulator.ANGLE_FEATURE_SIZE
+    decoder = DecoderState(h=h0, c=c0, prev_action=jnp.zeros((feature_size,), jnp.float32))
+    sim_state = simulator.reset(sim_params, episode)
+    max_nodes, max_edges = config.capacity
+    graph = graph_lib.init(
+        max_nodes, max_edges, agent.config.node_dim, simulator.ANGLE_FEATURE_SIZE, sim_state.viewpoint,
+        jnp.zeros((agent.config.node_dim,), jnp.float32),
+    )
+    dtw_row = supervision.dtw_extend(
+        supervision.dtw_init(episode.path.shape[0]),
+        sim_params.distances[episode.scan, episode.start, episode.path], episode.path_mask,
+    )
+    carry = EpisodeCarry(
+        sim_state=sim_state, decoder=decoder, graph=graph,
+        trajectory=trajectory_lib.start(sim_state, config.max_trajectory_len), dtw_row=dtw_row, key=key,
+    )
+    ctx = _Context(agent, params, config, sim_params, episode, text, mode)
+    return jax.lax.scan(lambda c, t: decision_step(ctx, c, t), carry, jnp.arange(config.max_decisions))
+
+
+def rollout(
+    agent: Agent, params: Params, config: RolloutConfig, sim_params: SimParams,
+    batch: EpisodeBatch, key: jax.Array, mode: Mode,
+) -> RolloutOutput:
+    """Rolls out a batch of episodes (vmapped). Jittable with `agent`, `config`, `mode` static.
+
+    Args:
+      batch: an EpisodeBatch with a leading [B] axis.
+      key: a `jax.random.key`; split per episode.
+    """
+    keys = jax.random.split(key, batch.scan.shape[0])
+    carry, records = jax.vmap(
+        lambda e, k: rollout_episode(agent, params, config, sim_params, e, k, mode)
+    )(batch, keys)
+    return RolloutOutput(
+        trajectory=carry.trajectory, logits=records.logits, action_mask=records.action_mask,
+        action=records.action, target=records.target, active=records.active, stop=records.stop,
+        num_nodes=records.num_nodes, route_hops=records.route_hops,
+        graph_overflow=carry.graph.overflow, num_dropped=carry.graph.num_dropped,
+        stopped=jnp.any(records.stop, axis=1), num_invalid_steps=carry.sim_state.num_invalid_steps,
+    )
+
+
+def imitation_loss(output: RolloutOutput) -> jax.Array:
+    """[] mean cross-entropy of the policy against the targets over active decisions."""
+    logp = masked_log_softmax(output.logits, output.action_mask)  # [B, T, N]
+    picked = jnp.take_along_axis(logp, output.target[..., None], axis=-1)[..., 0]
+    weight = output.active.astype(jnp.float32)
+    return -jnp.sum(picked * weight) / jnp.maximum(jnp.sum(weight), 1.0)
+
+
+def init_params(agent: Agent, config: RolloutConfig, sim_params: SimParams, episode: EpisodeBatch, key: jax.Array):
+    """Initialises every parameter of `agent` on one (unbatched) episode's shapes."""
+    d = sim_params.max_degree
+    feature_size = sim_params.feature_size + simulator.ANGLE_FEATURE_SIZE
+    max_nodes, max_edges = config.capacity
+    node_dim = agent.config.node_dim
+    graph = graph_lib.init(
+        max_nodes, max_edges, node_dim, simulator.ANGLE_FEATURE_SIZE, episode.start, jnp.zeros((node_dim,))
+    )
+    location_dim = sim_params.feature_size + feature_size + agent.config.hidden_dim
+    # Jitted: initialising op by op would dispatch every planner op eagerly (tens of seconds).
+    init = jax.jit(
+        lambda k, tokens, token_mask, g: agent.init(
+            k, tokens, token_mask, jnp.zeros((d, feature_size)), jnp.ones((d,), bool), jnp.zeros((location_dim,)), g
+        )["params"]
+    )
+    return init(key, episode.tokens, episode.token_mask, graph)

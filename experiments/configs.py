@@ -1,0 +1,128 @@
+"""Named run configurations: presets and the paper's Table 3 ablations as `replace` variants.
+
+`get(name)` returns a preset; an unknown name raises and lists the valid ones. Presets:
+
+* `tiny`: a few-second run for the tests (small dims, 4 decisions).
+* `synth`: the embedded default (`make train`): the generated houses, sized to train in under
+  20 minutes on a 2-core CPU (smaller dims than the paper; see README for the measured run).
+* `r2r`: the original code's R2R hyper-parameters (hidden 512, planner 256, 3 channels, 6
+  proxies, pooling dim 32, 3 message-passing steps, 10 decisions, batch 28, lr 1e-4) on the real
+  graphs; features default to `synthetic` 2048-d until real ResNet features are supplied.
+* `r4r`: as `r2r` with 20 decisions on the R4R files.
+* ablations of the synth preset: `synth_local` (the base agent alone), `synth_mp0` (no message
+  passing), `synth_channels1`, `synth_graphdim_x3`, `synth_topk4`, `synth_sup_shortest`,
+  `synth_sup_furthest`, `synth_full_graph`, `synth_no_route_updates`, `synth_no_vision`.
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+from egp_jax.agent import AgentConfig, PolicyKind
+from egp_jax.config import Config, DataConfig, OptimConfig
+from egp_jax.planner import PlannerConfig
+from egp_jax.rollout import RolloutConfig
+from egp_jax.supervision import Supervision
+
+R2R_AGENT = AgentConfig(
+    embed_dim=256, hidden_dim=512, visual_dim=512, node_dim=256,
+    planner=PlannerConfig(num_proxies=6, pool_dim=32, plan_dim=256, pool_steps=3, plan_steps=3, num_channels=3),
+)
+
+R2R = Config(
+    name="r2r",
+    data=DataConfig(data_dir="../shared/data", features="synthetic", feature_size=2048),
+    agent=R2R_AGENT,
+    rollout=RolloutConfig(max_decisions=10, top_k=16, supervision=Supervision.GRAPH_NDTW),
+    optim=OptimConfig(learning_rate=1e-4),
+    batch_size=28,  # the original code's batch size
+    num_iterations=60_000,
+    eval_every=1000,
+    checkpoint_every=1000,
+)
+
+R4R = replace(
+    R2R, name="r4r", data=replace(R2R.data, dataset="R4R"), rollout=replace(R2R.rollout, max_decisions=20)
+)
+
+SYNTH_AGENT = AgentConfig(
+    embed_dim=128, hidden_dim=256, visual_dim=256, node_dim=128,
+    planner=PlannerConfig(num_proxies=6, pool_dim=32, plan_dim=128, pool_steps=3, plan_steps=3, num_channels=3),
+)
+
+SYNTH = Config(
+    name="synth",
+    data=DataConfig(data_dir="data/synth", features="auto"),
+    agent=SYNTH_AGENT,
+    rollout=RolloutConfig(max_decisions=10, top_k=16),
+    optim=OptimConfig(learning_rate=1e-3, grad_clip_norm=1.0),
+    batch_size=32,
+    eval_batch_size=128,
+    num_iterations=3000,
+    eval_every=500,
+    log_every=25,
+    checkpoint_every=250,
+)
+
+TINY = Config(
+    name="tiny",
+    data=DataConfig(data_dir="data/synth_small", features="auto", max_eval_episodes=16),
+    agent=AgentConfig(
+        embed_dim=16, hidden_dim=32, visual_dim=32, node_dim=16,
+        planner=PlannerConfig(num_proxies=3, pool_dim=8, plan_dim=16, pool_steps=1, plan_steps=1, num_channels=2),
+    ),
+    rollout=RolloutConfig(max_decisions=4, top_k=16),
+    optim=OptimConfig(learning_rate=3e-3),
+    batch_size=8,
+    eval_batch_size=16,
+    num_iterations=20,
+    eval_every=10,
+    log_every=5,
+    checkpoint_every=5,
+    max_checkpoints=2,
+)
+
+
+def _planner(config: Config, **changes) -> Config:
+    return replace(config, agent=replace(config.agent, planner=replace(config.agent.planner, **changes)))
+
+
+def _ablations(base: Config) -> dict[str, Config]:
+    p = base.agent.planner
+    n = base.name
+    return {
+        f"{n}_local": replace(base, name=f"{n}_local", agent=replace(base.agent, policy=PolicyKind.LOCAL)),
+        f"{n}_mp0": replace(_planner(base, pool_steps=0, plan_steps=0), name=f"{n}_mp0"),
+        f"{n}_channels1": replace(_planner(base, num_channels=1), name=f"{n}_channels1"),
+        f"{n}_graphdim_x3": replace(_planner(base, plan_dim=3 * p.plan_dim), name=f"{n}_graphdim_x3"),
+        f"{n}_full_graph": replace(_planner(base, full_graph=True), name=f"{n}_full_graph"),
+        f"{n}_topk4": replace(base, name=f"{n}_topk4", rollout=replace(base.rollout, top_k=4)),
+        f"{n}_sup_shortest": replace(
+            base, name=f"{n}_sup_shortest", rollout=replace(base.rollout, supervision=Supervision.SHORTEST)
+        ),
+        f"{n}_sup_furthest": replace(
+            base, name=f"{n}_sup_furthest", rollout=replace(base.rollout, supervision=Supervision.GRAPH_FURTHEST)
+        ),
+        f"{n}_no_route_updates": replace(
+            base, name=f"{n}_no_route_updates", rollout=replace(base.rollout, update_along_route=False)
+        ),
+        f"{n}_no_vision": replace(base, name=f"{n}_no_vision", data=replace(base.data, features="none")),
+    }
+
+
+PRESETS: dict[str, Config] = {
+    "tiny": TINY, "synth": SYNTH, "r2r": R2R, "r4r": R4R,
+    **_ablations(SYNTH), **_ablations(R2R),
+}
+
+
+def get(name: str) -> Config:
+    """The preset called `name`. Raises ValueError listing the valid names."""
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown config {name!r}; valid: {', '.join(sorted(PRESETS))}") from None
+
+
+def names() -> list[str]:
+    return sorted(PRESETS)
+
