@@ -56,7 +56,9 @@ class RolloutConfig:
     `max_nodes`/`max_edges` default to `graph.default_capacity(max_decisions, 13, top_k)`, which
     no R2R episode can overflow; `max_route_hops` bounds a graph jump's hops (a route runs through
     visited nodes only, so `max_decisions + 1` hops always suffice: intermediates are distinct
-    visited nodes).
+    visited nodes). Along a jump the decoder is updated on every intermediate hop
+    (`update_along_route`, as the paper) or, with `max_route_updates = u`, on the last u of them:
+    a speed knob, since under vmap each possible update is computed for every episode.
     """
 
     max_decisions: int = 10
@@ -65,6 +67,7 @@ class RolloutConfig:
     max_edges: int | None = None
     max_route_hops: int | None = None
     update_along_route: bool = True
+    max_route_updates: int | None = None
     supervision: Supervision = Supervision.GRAPH_NDTW
 
     @property
@@ -75,6 +78,14 @@ class RolloutConfig:
     @property
     def route_hops(self) -> int:
         return self.max_route_hops or self.max_decisions + 1
+
+    @property
+    def num_route_updates(self) -> int:
+        """Decoder updates per graph jump: every intermediate hop, unless capped or turned off."""
+        if not self.update_along_route:
+            return 0
+        full = self.route_hops - 1
+        return full if self.max_route_updates is None else min(self.max_route_updates, full)
 
     @property
     def max_trajectory_len(self) -> int:
@@ -161,16 +172,30 @@ def _node_embeddings(ctx: _Context, obs: Observation, out: DecoderOutput):
     )
 
 
+class _Hop(NamedTuple):
+    """What one walked hop leaves for the decoder updates."""
+
+    observation: Observation  # at the node the hop arrived at, facing along the hop
+    action_feature: jax.Array  # [F + 128] the hop's candidate input at the node it left
+    update: jax.Array  # [] bool an intermediate hop whose observation updates the decoder
+
+
 def walk_route(ctx: _Context, carry: EpisodeCarry, hops: jax.Array, hop_mask: jax.Array) -> EpisodeCarry:
     """Walks node slots `hops` (masked) hop by hop in the simulator.
 
-    Every hop is recorded; intermediate hops update the decoder with their observation (when
-    `update_along_route`), and the last hop's feature becomes the decoder's previous action.
+    Every hop is a simulator step and is recorded in the trajectory. Then the decoder takes one
+    step on the observation of each intermediate node (all but the last hop's, whose
+    observation starts the next decision), at most `config.num_route_updates` of them: the last
+    ones before the target. The last hop's feature becomes the decoder's previous action.
+
+    Moving and updating are two scans so that the (cheap) walk covers every possible hop while
+    the (costly) decoder runs only `num_route_updates` times: under vmap every step of a scan is
+    computed for every episode, whether or not its route is that long.
     """
     graph = carry.graph
 
     def hop(c: EpisodeCarry, inputs):
-        slot, real, is_last = inputs
+        slot, real = inputs
         obs = simulator.observe(ctx.sim_params, c.sim_state)
         target_vp = graph.viewpoint[slot]
         k = jnp.argmax(obs.candidate_mask & (obs.candidates == target_vp))
@@ -182,15 +207,29 @@ def walk_route(ctx: _Context, carry: EpisodeCarry, hops: jax.Array, hop_mask: ja
             ctx.episode.path_mask,
         )
         decoder = c.decoder.replace(prev_action=action_feature)
-        if ctx.config.update_along_route:
-            updated, _ = _decode(ctx, decoder, simulator.observe(ctx.sim_params, sim_state))
-            decoder = _select(is_last, decoder, updated.replace(prev_action=action_feature))
         new = c._replace(sim_state=sim_state, decoder=decoder, trajectory=traj, dtw_row=dtw_row)
-        return _select(real, new, c), None
+        return _select(real, new, c), (sim_state, action_feature)
 
-    is_last = hop_mask & ~jnp.concatenate([hop_mask[1:], jnp.zeros((1,), bool)])
-    carry, _ = jax.lax.scan(hop, carry, (hops, hop_mask, is_last))
-    return carry
+    carry, (states, features) = jax.lax.scan(hop, carry, (hops, hop_mask))
+    num_updates = ctx.config.num_route_updates
+    if num_updates == 0:
+        return carry
+    # Intermediate hops are those followed by another real hop (masks are prefixes); take the
+    # last `num_updates` of them, in walking order.
+    num_hops = jnp.sum(hop_mask.astype(jnp.int32))
+    index = jnp.maximum(num_hops - 1 - num_updates, 0) + jnp.arange(num_updates)
+    use = index < num_hops - 1
+    index = jnp.minimum(index, hops.shape[0] - 1)
+    at = jax.tree.map(lambda x: x[index], states)
+    observations = jax.vmap(lambda st: simulator.observe(ctx.sim_params, st))(at)
+
+    def update(decoder: DecoderState, h: _Hop):
+        updated, _ = _decode(ctx, decoder.replace(prev_action=h.action_feature), h.observation)
+        return _select(h.update, updated, decoder), None
+
+    final_action = carry.decoder.prev_action
+    decoder, _ = jax.lax.scan(update, carry.decoder, _Hop(observations, features[index], use))
+    return carry._replace(decoder=decoder.replace(prev_action=final_action))
 
 
 def decision_step(ctx: _Context, carry: EpisodeCarry, step: jax.Array) -> tuple[EpisodeCarry, DecisionRecord]:

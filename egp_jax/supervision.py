@@ -64,13 +64,15 @@ def dtw_extend(row: DtwRow, point_to_reference: jax.Array, path_mask: jax.Array)
       path_mask: [P] bool real reference entries (a prefix).
     """
     old = row.cost
-
-    def cell(left, inputs):
-        c, up, diag, real = inputs
-        value = jnp.where(real, c + jnp.minimum(jnp.minimum(up, left), diag), _BIG)
-        return value, value
-
-    _, new = jax.lax.scan(cell, jnp.float32(_BIG), (point_to_reference, old[1:], old[:-1], path_mask))
+    # new[j] = c_j + min(old[j], new[j-1], old[j-1]) is a min-plus recurrence along j. With
+    # a_j = c_j + min(old[j], old[j-1]) and C_j = c_1 + ... + c_j it unrolls to
+    # new[j] = C_j + min_{k <= j} (a_k - C_k): a cumulative sum and a cumulative minimum, with
+    # no sequential scan (cheaper to compile inside the rollout's nested vmaps).
+    c = jnp.where(path_mask, point_to_reference, 0.0)
+    a = c + jnp.minimum(old[1:], old[:-1])
+    cum = jnp.cumsum(c)
+    new = cum + jax.lax.cummin(a - cum, axis=0)
+    new = jnp.where(path_mask, jnp.minimum(new, _BIG), _BIG)
     return DtwRow(cost=jnp.concatenate([jnp.full((1,), _BIG, jnp.float32), new]))
 
 

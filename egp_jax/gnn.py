@@ -1,0 +1,185 @@
+"""The typed message-passing operator GNN(G, r; K, d) of the paper's section 3.2.1.
+
+Both graph kinds the planner uses go through one code path, a weighted edge list (`EdgeList`):
+
+  * the agent's sparse graph (`edges_from_graph`): its padded edge list, each edge weighted by
+    the one-hot of its type, so `weight[e, n] = M[src_e, dst_e, n]`;
+  * the small dense proxy graph (`fully_connected_edges`): all N'^2 ordered pairs (self pairs
+    included) weighted by the soft connectivity `M̄[n, i, j]`, with the pooled edge features.
+
+Convention: `M[i, j, n] = 1` means an edge i -> j (i = src, j = dst) of type n, and edge features
+are stored with the edge (`E[i, j]`). The paper's update is, for each node i,
+
+    e_ij = sum_n M_ijn f_n(v_i, v_j, e_ij),     v_i <- g(sum_j e_ij, v_i),
+
+i.e. node i hears along its *outgoing* edges. In the agent's graph that alone would leave
+frontier nodes (which have no outgoing edges) without messages, and, read as incoming edges
+instead, would leave visited nodes deaf to their frontier children. We therefore apply the same
+formula to the connectivity tensor extended with its transpose, [M, Mᵀ] (2|F| function types):
+every directed edge carries a message to each of its endpoints, with a message function chosen
+by its type and by which end receives. Frontier nodes hear from the visited nodes that see them,
+visited nodes from all their neighbours; the proxy graph's Mᵀ types are just the transposed soft
+connectivities, so both kinds keep one meaning.
+
+Pieces (all weights shared across the K steps, as in gated graph networks):
+  * input network f_in: `act(W_v v + W_r r + b)` on nodes and, with its own weights (the input
+    sizes differ), on edges; this is a Dense layer on the concatenation [v; r] written as a sum.
+  * message functions f_n: one single-layer perceptron per (type, receiving end),
+    `act(W_n [v_receiver; v_sender; e_1] + b_n)`; the edge term uses the input-network edge
+    embedding e_1 at every step, as the paper writes.
+  * aggregator g: a GRU cell with the summed messages as input and the node state as carry
+    (the gated update of Li et al.'s GGNN), so a node without messages still updates smoothly.
+  * W_out: a linear map to `out_dim`.
+
+Padding: node features and edge features are replaced by zeros outside their masks before use,
+masked edges carry no message, and padded node rows of the output are zero.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from egp_jax.graph import NUM_EDGE_TYPES, PlannerGraph
+
+
+@struct.dataclass
+class EdgeList:
+    """A weighted, typed, padded edge list: the input format of `GNN`.
+
+    E edges over N nodes, F function types. A real edge must join real nodes.
+    """
+
+    src: jax.Array  # [E] int32 source node
+    dst: jax.Array  # [E] int32 target node
+    weight: jax.Array  # [E, F] float32 connectivity M[src, dst, n] per type, >= 0, 0 on padding
+    feature: jax.Array  # [E, De] float32 edge embedding, 0 on padding
+    mask: jax.Array  # [E] bool real edges
+
+    @property
+    def num_types(self) -> int:
+        return int(self.weight.shape[-1])
+
+
+def edges_from_graph(graph: PlannerGraph) -> EdgeList:
+    """The planner graph's edge list with one-hot type weights.
+
+    An edge only counts if its mask is set and both endpoints are in range and real, so a
+    malformed padding row can never reach a real node.
+    """
+    n = graph.max_nodes
+    src, dst = graph.edge_src, graph.edge_dst
+    in_range = (src >= 0) & (src < n) & (dst >= 0) & (dst < n)
+    src = jnp.where(in_range, src, 0)
+    dst = jnp.where(in_range, dst, 0)
+    mask = graph.edge_mask & in_range & graph.node_mask[src] & graph.node_mask[dst]
+    weight = jax.nn.one_hot(graph.edge_type, NUM_EDGE_TYPES, dtype=jnp.float32)
+    return EdgeList(
+        src=src.astype(jnp.int32),
+        dst=dst.astype(jnp.int32),
+        weight=jnp.where(mask[:, None], weight, 0.0),
+        feature=jnp.where(mask[:, None], graph.edge_feature, 0.0),
+        mask=mask,
+    )
+
+
+def fully_connected_edges(connectivity: jax.Array, feature: jax.Array) -> EdgeList:
+    """A dense graph as the edge list of all its ordered pairs (row-major: edge i * N' + j).
+
+    Args:
+      connectivity: [F, N', N'] soft connectivity, `connectivity[n, i, j]` for i -> j.
+      feature: [N', N', De] edge features of i -> j.
+
+    Returns:
+      An EdgeList of N'^2 edges, all real.
+    """
+    num_types, size, _ = connectivity.shape
+    if connectivity.shape != (num_types, size, size) or feature.shape[:2] != (size, size):
+        raise ValueError(
+            f"fully_connected_edges needs connectivity [F, N', N'] and feature [N', N', De], got "
+            f"{connectivity.shape} and {feature.shape}"
+        )
+    index = jnp.arange(size, dtype=jnp.int32)
+    return EdgeList(
+        src=jnp.repeat(index, size),
+        dst=jnp.tile(index, size),
+        weight=connectivity.reshape(num_types, size * size).T,
+        feature=feature.reshape(size * size, feature.shape[-1]),
+        mask=jnp.ones((size * size,), bool),
+    )
+
+
+class GNN(nn.Module):
+    """GNN(G, r; K, d): input network, K typed message-passing steps, output map.
+
+    Attributes:
+      hidden_dim: d, the propagation dimension.
+      out_dim: size of the output node vectors (W_out).
+      num_steps: K; 0 gives W_out(f_in(v, r)).
+      out_bias: whether W_out has a bias (a bias is pointless, and gets no gradient, when its
+        output is softmax-normalised over nodes).
+      activation: the nonlinearity of f_in and of the message functions.
+      dtype: computation dtype (None: from the inputs).
+      param_dtype: parameter dtype.
+    """
+
+    hidden_dim: int
+    out_dim: int
+    num_steps: int
+    out_bias: bool = True
+    activation: Callable[[jax.Array], jax.Array] = nn.relu
+    dtype: Any = None
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(
+        self, nodes: jax.Array, node_mask: jax.Array, edges: EdgeList, context: jax.Array
+    ) -> jax.Array:
+        """Refines the node vectors of one graph.
+
+        Args:
+          nodes: [N, Dv] node vectors v_0.
+          node_mask: [N] bool real nodes.
+          edges: E edges with F types.
+          context: [Dc] the context r, shared by every node and edge.
+
+        Returns:
+          [N, out_dim] refined node vectors, zero on padded nodes.
+        """
+        num_nodes = nodes.shape[0]
+        num_types = edges.num_types
+        d = self.hidden_dim
+        act = self.activation
+        dense = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        nodes = jnp.where(node_mask[:, None], nodes, 0.0)
+        feature = jnp.where(edges.mask[:, None], edges.feature, 0.0)
+        weight = jnp.where(edges.mask[:, None], edges.weight, 0.0)
+        src = jnp.where(edges.mask, jnp.clip(edges.src, 0, num_nodes - 1), 0)
+        dst = jnp.where(edges.mask, jnp.clip(edges.dst, 0, num_nodes - 1), 0)
+
+        node_context = nn.Dense(d, use_bias=False, name="node_context", **dense)(context)
+        h = act(nn.Dense(d, name="node_input", **dense)(nodes) + node_context[None, :])
+        if self.num_steps > 0:
+            edge_context = nn.Dense(d, use_bias=False, name="edge_context", **dense)(context)
+            e1 = act(nn.Dense(d, name="edge_input", **dense)(feature) + edge_context[None, :])
+            # Types [0, F) are received at dst (M), types [F, 2F) at src (Mᵀ).
+            shape = (2 * num_types, d)
+            edge_term = nn.DenseGeneral(shape, name="message_edge", **dense)(e1)  # [E, 2F, d]
+            receiver = nn.DenseGeneral(shape, use_bias=False, name="message_receiver", **dense)
+            sender = nn.DenseGeneral(shape, use_bias=False, name="message_sender", **dense)
+            aggregator = nn.GRUCell(d, name="aggregator", **dense)
+            for _ in range(self.num_steps):
+                as_receiver, as_sender = receiver(h), sender(h)  # [N, 2F, d]
+                to_dst = act(as_receiver[dst, :num_types] + as_sender[src, :num_types] + edge_term[:, :num_types])
+                to_src = act(as_receiver[src, num_types:] + as_sender[dst, num_types:] + edge_term[:, num_types:])
+                to_dst = jnp.einsum("ef,efd->ed", weight, to_dst)
+                to_src = jnp.einsum("ef,efd->ed", weight, to_src)
+                message = jax.ops.segment_sum(
+                    jnp.where(edges.mask[:, None], to_dst, 0.0), dst, num_segments=num_nodes
+                ) + jax.ops.segment_sum(jnp.where(edges.mask[:, None], to_src, 0.0), src, num_segments=num_nodes)
+                h, _ = aggregator(h, message)
+        out = nn.Dense(self.out_dim, use_bias=self.out_bias, name="output", **dense)(h)
+        return jnp.where(node_mask[:, None], out, 0.0)
