@@ -15,6 +15,8 @@ import typing
 from typing import Any, Callable
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 from flax import linen as nn
 
 from egp_jax.agent import AgentConfig, PolicyKind
@@ -60,6 +62,8 @@ def _encode(value: Any) -> Any:
         return {f.name: _encode(getattr(value, f.name)) for f in dataclasses.fields(value)}
     if isinstance(value, enum.Enum):
         return value.value
+    if isinstance(value, (type, np.dtype)) and _is_dtype(value):
+        return np.dtype(value).name
     if callable(value):
         for name, fn in ACTIVATIONS.items():
             if fn is value:
@@ -68,6 +72,14 @@ def _encode(value: Any) -> Any:
     if isinstance(value, tuple):
         return list(value)
     return value
+
+
+def _is_dtype(value: Any) -> bool:
+    try:
+        np.dtype(value)
+    except TypeError:
+        return False
+    return True
 
 
 def to_dict(config: Config) -> dict:
@@ -97,7 +109,10 @@ def _decode(tp: Any, value: Any, where: str) -> Any:
         unknown = set(value) - names
         if unknown:
             raise ValueError(f"{where}: unknown fields {sorted(unknown)} for {tp.__name__}; valid: {sorted(names)}")
-        return tp(**{k: _decode(hints[k], v, f"{where}.{k}") for k, v in value.items()})
+        return tp(**{
+            k: jnp.dtype(v) if k.endswith("dtype") and isinstance(v, str) else _decode(hints[k], v, f"{where}.{k}")
+            for k, v in value.items()
+        })
     if isinstance(tp, type) and issubclass(tp, enum.Enum):
         try:
             return tp(value)

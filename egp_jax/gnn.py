@@ -171,15 +171,17 @@ class GNN(nn.Module):
             receiver = nn.DenseGeneral(shape, use_bias=False, name="message_receiver", **dense)
             sender = nn.DenseGeneral(shape, use_bias=False, name="message_sender", **dense)
             aggregator = nn.GRUCell(d, name="aggregator", **dense)
+            of_m, of_mt = slice(0, num_types), slice(num_types, 2 * num_types)  # M types, Mᵀ types
+
+            def deliver(pre_activation, receivers):  # [E, F, d] -> [N, d] summed at the receivers
+                message = jnp.einsum("ef,efd->ed", weight, act(pre_activation))
+                message = jnp.where(edges.mask[:, None], message, 0.0)
+                return jax.ops.segment_sum(message, receivers, num_segments=num_nodes)
+
             for _ in range(self.num_steps):
                 as_receiver, as_sender = receiver(h), sender(h)  # [N, 2F, d]
-                to_dst = act(as_receiver[dst, :num_types] + as_sender[src, :num_types] + edge_term[:, :num_types])
-                to_src = act(as_receiver[src, num_types:] + as_sender[dst, num_types:] + edge_term[:, num_types:])
-                to_dst = jnp.einsum("ef,efd->ed", weight, to_dst)
-                to_src = jnp.einsum("ef,efd->ed", weight, to_src)
-                message = jax.ops.segment_sum(
-                    jnp.where(edges.mask[:, None], to_dst, 0.0), dst, num_segments=num_nodes
-                ) + jax.ops.segment_sum(jnp.where(edges.mask[:, None], to_src, 0.0), src, num_segments=num_nodes)
-                h, _ = aggregator(h, message)
+                at_dst = as_receiver[dst, of_m] + as_sender[src, of_m] + edge_term[:, of_m]
+                at_src = as_receiver[src, of_mt] + as_sender[dst, of_mt] + edge_term[:, of_mt]
+                h, _ = aggregator(h, deliver(at_dst, dst) + deliver(at_src, src))
         out = nn.Dense(self.out_dim, use_bias=self.out_bias, name="output", **dense)(h)
         return jnp.where(node_mask[:, None], out, 0.0)

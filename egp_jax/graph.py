@@ -74,7 +74,7 @@ class PlannerGraph:
     edge_feature: jax.Array  # [E, De] float32
     edge_length: jax.Array  # [E] float32 metres
     edge_mask: jax.Array  # [E] bool
-    route_distance: jax.Array  # [N, N] float32 known-route metres through visited nodes, NO_ROUTE where none
+    route_distance: jax.Array  # [N, N] float32 known-route metres via visited nodes, NO_ROUTE where none
     route_next: jax.Array  # [N, N] int32 next slot on that route (the row's own slot where none)
     current: jax.Array  # [] int32 slot of the agent
     overflow: jax.Array  # [] bool some node or edge did not fit and was dropped
@@ -295,14 +295,12 @@ def expand(
     d = cand_viewpoint.shape[0]
     if top_k < 1:
         raise ValueError(f"expand needs top_k >= 1, got {top_k}")
-    if cand_embedding.shape != (d, graph.node_embedding.shape[-1]):
-        raise ValueError(
-            f"cand_embedding has shape {cand_embedding.shape}, expected {(d, graph.node_embedding.shape[-1])}"
-        )
-    if cand_edge_feature.shape != (d, graph.edge_feature.shape[-1]):
-        raise ValueError(
-            f"cand_edge_feature has shape {cand_edge_feature.shape}, expected {(d, graph.edge_feature.shape[-1])}"
-        )
+    for name, value, width in (
+        ("cand_embedding", cand_embedding, graph.node_embedding.shape[-1]),
+        ("cand_edge_feature", cand_edge_feature, graph.edge_feature.shape[-1]),
+    ):
+        if value.shape != (d, width):
+            raise ValueError(f"{name} has shape {value.shape}, expected {(d, width)}")
     for name, value in (("cand_mask", cand_mask), ("cand_length", cand_length), ("cand_score", cand_score)):
         if value.shape != (d,):
             raise ValueError(f"{name} has shape {value.shape}, expected ({d},)")
@@ -344,7 +342,8 @@ def expand(
     def admit(room, need):
         nodes_left, edges_left = room
         wants_node, wants_edges, wanted = need
-        ok = wanted & (wants_edges > 0) & (wants_node.astype(jnp.int32) <= nodes_left) & (wants_edges <= edges_left)
+        fits = (wants_node.astype(jnp.int32) <= nodes_left) & (wants_edges <= edges_left)
+        ok = wanted & (wants_edges > 0) & fits
         node_ordinal = jnp.int32(graph.max_nodes) - graph.num_nodes - nodes_left
         edge_ordinal = jnp.int32(graph.max_edges) - graph.num_edges - edges_left
         taken = (jnp.where(ok, wants_node.astype(jnp.int32), 0), jnp.where(ok, wants_edges, 0))
@@ -410,16 +409,18 @@ def expand(
 def visit(graph: PlannerGraph, slot: jax.Array | int, location_embedding: jax.Array) -> PlannerGraph:
     """The agent arrives at `slot`.
 
-    A frontier node becomes visited: its embedding is replaced by `location_embedding`, its
-    incoming FRONTIER edges become FORWARD (visited -> it) and each gains a BACKWARD twin (as
-    many as fit; the rest are dropped and counted), and routes may now pass through it. At an
-    already-visited node only `current` moves. A `slot` that is not a real node (out of range or
-    padding) leaves the graph unchanged.
+    The node's embedding becomes `location_embedding` on every arrival (the paper embeds the
+    location observed at each state the agent stands at; this also lets a rollout `init` with a
+    placeholder start embedding and set it with its first `visit`). A frontier node becomes
+    visited: its incoming FRONTIER edges become FORWARD (visited -> it) and each gains a BACKWARD
+    twin (as many as fit; the rest are dropped and counted), and routes may now pass through it.
+    At an already-visited node the edges and routes are unchanged. A `slot` that is not a real
+    node (out of range or padding) leaves the graph unchanged.
 
     Args:
       graph: the graph.
       slot: [] int32 node slot reached.
-      location_embedding: [Dn] the location's embedding (used only if it was a frontier node).
+      location_embedding: [Dn] the location's embedding.
 
     Returns:
       The updated graph.
@@ -427,7 +428,8 @@ def visit(graph: PlannerGraph, slot: jax.Array | int, location_embedding: jax.Ar
     n, e = graph.max_nodes, graph.max_edges
     if location_embedding.shape != graph.node_embedding.shape[-1:]:
         raise ValueError(
-            f"location_embedding has shape {location_embedding.shape}, expected {graph.node_embedding.shape[-1:]}"
+            f"location_embedding has shape {location_embedding.shape}, "
+            f"expected {graph.node_embedding.shape[-1:]}"
         )
     slot = jnp.asarray(slot, jnp.int32)
     # Gathers clamp out-of-range indices, which could land on a real slot: check the range first.
@@ -457,13 +459,15 @@ def visit(graph: PlannerGraph, slot: jax.Array | int, location_embedding: jax.Ar
     return graph.replace(
         visited=graph.visited | (is_target & real),
         node_embedding=jnp.where(
-            (is_target & was_frontier)[:, None],
+            (is_target & real)[:, None],
             location_embedding.astype(jnp.float32)[None, :],
             graph.node_embedding,
         ),
         edge_src=twin(graph.edge_src, graph.edge_dst),
         edge_dst=twin(graph.edge_dst, graph.edge_src),
-        edge_type=twin(jnp.where(incoming, EdgeType.FORWARD, graph.edge_type), jnp.int32(EdgeType.BACKWARD)),
+        edge_type=twin(
+            jnp.where(incoming, EdgeType.FORWARD, graph.edge_type), jnp.int32(EdgeType.BACKWARD)
+        ),
         edge_feature=twin(graph.edge_feature, graph.edge_feature),
         edge_length=twin(graph.edge_length, graph.edge_length),
         edge_mask=twin(graph.edge_mask, True),

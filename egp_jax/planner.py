@@ -34,7 +34,7 @@ from egp_jax.masking import LARGE_NEGATIVE, masked_softmax
 class PoolNorm(enum.Enum):
     """Which axis the pooling softmax normalises."""
 
-    NODES = "nodes"  # over real nodes, per proxy: each proxy node is a convex mix of real nodes (original code)
+    NODES = "nodes"  # over real nodes, per proxy: each proxy is a convex mix of real nodes (original code)
     PROXIES = "proxies"  # over proxies, per node (DiffPool)
 
 
@@ -88,7 +88,7 @@ class PlannerOutput:
     node_embedding: jax.Array  # [N, Dn] float32 refined node embeddings, 0 on padding
     logits: jax.Array  # [N] float32 policy logits, LARGE_NEGATIVE on invalid actions
     action_mask: jax.Array  # [N] bool valid actions: frontier nodes + the current node (STOP)
-    pooling: jax.Array  # [C, N, N'] float32 assignment A per channel, 0 on padded nodes (all 0 with full_graph)
+    pooling: jax.Array  # [C, N, N'] float32 assignment A per channel, 0 on padding (all 0 if full_graph)
 
 
 @struct.dataclass
@@ -222,7 +222,9 @@ class EGPPlanner(nn.Module):
         if cfg.residual:
             refined = refined + nodes
         refined = jnp.where(graph.node_mask[:, None], refined, 0.0)
-        query = nn.Dense(node_dim, use_bias=False, name="query", dtype=cfg.dtype, param_dtype=cfg.param_dtype)(context)
+        query = nn.Dense(
+            node_dim, use_bias=False, name="query", dtype=cfg.dtype, param_dtype=cfg.param_dtype
+        )(context)
         logits = jnp.einsum("nd,d->n", refined, query.astype(jnp.float32))
         action_mask = graph.valid_action_mask
         return PlannerOutput(

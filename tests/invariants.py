@@ -127,7 +127,9 @@ def pad_graph(graph: PlannerGraph, max_nodes: int, max_edges: int, seed: int | N
     )
 
 
-def permute_graph(graph: PlannerGraph, node_perm: np.ndarray, edge_perm: np.ndarray | None = None) -> PlannerGraph:
+def permute_graph(
+    graph: PlannerGraph, node_perm: np.ndarray, edge_perm: np.ndarray | None = None
+) -> PlannerGraph:
     """The same graph with slots reordered: new node slot s holds old slot `node_perm[s]`, new
     edge slot k holds old edge `edge_perm[k]`."""
     g = jax.tree.map(np.asarray, graph)
@@ -199,7 +201,9 @@ def restrict_graph(graph: PlannerGraph, num_nodes: int, num_edges: int) -> dict[
     return graph_real_part(graph_prefix(graph, num_nodes, num_edges))
 
 
-def permute_graph_output(graph: PlannerGraph, node_perm: np.ndarray, edge_perm: np.ndarray | None = None) -> dict:
+def permute_graph_output(
+    graph: PlannerGraph, node_perm: np.ndarray, edge_perm: np.ndarray | None = None
+) -> dict:
     """The real part of a graph output permuted as `permute_graph` permutes its input."""
     return graph_real_part(permute_graph(graph, node_perm, edge_perm))
 
@@ -207,7 +211,9 @@ def permute_graph_output(graph: PlannerGraph, node_perm: np.ndarray, edge_perm: 
 # ----------------------------------------------------------------------------- assertions
 
 
-def assert_trees_close(actual: Any, expected: Any, atol: float = 1e-5, rtol: float = 1e-5, what: str = "") -> None:
+def assert_trees_close(
+    actual: Any, expected: Any, atol: float = 1e-5, rtol: float = 1e-5, what: str = ""
+) -> None:
     """Leaf-wise allclose (exact for ints and bools), naming the first leaf that differs."""
     actual_leaves, actual_tree = jax.tree_util.tree_flatten_with_path(actual)
     expected_leaves, expected_tree = jax.tree_util.tree_flatten_with_path(expected)
@@ -276,6 +282,17 @@ def assert_traces_once(fn: Callable, arg_sets: Sequence[tuple]) -> list:
 
     jitted = jax.jit(chex.assert_max_traces(traced, n=1))
     return [jax.block_until_ready(jitted(*args)) for args in arg_sets]
+
+
+def random_params(init_fn: Callable, *args: Any, seed: int = 0, scale: float = 0.3) -> Any:
+    """Parameters shaped as `init_fn(key, *args)` returns them, drawn N(0, scale^2) in numpy.
+
+    Skips compiling the module's initialisers (the GRU's orthogonal init alone costs seconds
+    of XLA compile on CPU); every leaf, biases included, is nonzero so gradient checks bite.
+    """
+    rng = np.random.default_rng(seed)
+    shapes = jax.eval_shape(init_fn, jax.random.key(0), *args)
+    return jax.tree.map(lambda s: jnp.asarray(rng.normal(scale=scale, size=s.shape), s.dtype), shapes)
 
 
 def assert_grads_reach_every_leaf(grads: Any) -> None:
@@ -351,7 +368,8 @@ def random_planner_graph(
         feature = (offset / np.maximum(length, 1e-6)[:, None]) @ direction
         return expand(
             g, jnp.asarray(nbrs, jnp.int32), jnp.asarray(mask[here]), jnp.asarray(candidate[nbrs]),
-            jnp.asarray(feature, jnp.float32), jnp.asarray(length), jnp.asarray(rng.normal(size=len(nbrs)), jnp.float32),
+            jnp.asarray(feature, jnp.float32), jnp.asarray(length),
+            jnp.asarray(rng.normal(size=len(nbrs)), jnp.float32),
             step=step,
         )
 

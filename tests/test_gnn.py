@@ -1,6 +1,8 @@
 """Tests for egp_jax.gnn: a loop-by-loop numpy reference, sparse == dense, directions, invariants."""
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -29,7 +31,8 @@ def reference_gnn(params, nodes, node_mask, src, dst, weight, feature, edge_mask
     h = relu(dense("node_input", nodes) + context @ p["node_context"]["kernel"])
     if num_steps:
         num_types = weight.shape[1]
-        e1 = relu(dense("edge_input", np.where(edge_mask[:, None], feature, 0.0)) + context @ p["edge_context"]["kernel"])
+        feature = np.where(edge_mask[:, None], feature, 0.0)
+        e1 = relu(dense("edge_input", feature) + context @ p["edge_context"]["kernel"])
         edge_term = np.einsum("ed,dtk->etk", e1, p["message_edge"]["kernel"]) + p["message_edge"]["bias"]
         gru = p["aggregator"]
         for _ in range(num_steps):
@@ -56,11 +59,14 @@ def graph():
     return invariants.random_planner_graph(0, num_decisions=3)
 
 
-def make(graph, num_steps, hidden=16, out=8, seed=0):
+@functools.lru_cache(maxsize=None)
+def make(num_steps, hidden=16, out=8, seed=0):
+    """(module, params, context, jitted apply on a PlannerGraph), built once per setting."""
+    graph = invariants.random_planner_graph(0, num_decisions=3)
     module = GNN(hidden, out, num_steps)
     context = jnp.asarray(np.random.default_rng(seed).normal(size=CONTEXT_DIM), jnp.float32)
     edges = jax.jit(edges_from_graph)(graph)
-    params = jax.jit(module.init)(jax.random.key(seed), graph.node_embedding, graph.node_mask, edges, context)
+    params = invariants.random_params(module.init, graph.node_embedding, graph.node_mask, edges, context, seed=seed)
     apply = jax.jit(lambda p, g, c: module.apply(p, g.node_embedding, g.node_mask, edges_from_graph(g), c))
     return module, params, context, apply
 
@@ -72,7 +78,7 @@ def test_graph_fixture_has_every_edge_type(graph):
 
 @pytest.mark.parametrize("num_steps", [0, 1, 2])
 def test_matches_numpy_reference(graph, num_steps):
-    _, params, context, apply = make(graph, num_steps)
+    _, params, context, apply = make(num_steps)
     edges = jax.tree.map(np.asarray, jax.jit(edges_from_graph)(graph))
     want = reference_gnn(
         params, np.asarray(graph.node_embedding, np.float64), np.asarray(graph.node_mask), edges.src, edges.dst,
@@ -83,7 +89,7 @@ def test_matches_numpy_reference(graph, num_steps):
 
 def test_sparse_and_dense_edge_lists_agree(graph):
     """The proxy path (all N^2 pairs, dense weights) equals the sparse path on the same graph."""
-    module, params, context, apply = make(graph, 2)
+    module, params, context, apply = make(2)
     g = jax.tree.map(np.asarray, graph)
     n = g.viewpoint.shape[0]
     connectivity = np.zeros((NUM_EDGE_TYPES, n, n), np.float32)
@@ -102,18 +108,19 @@ def test_messages_reach_both_ends_of_an_edge():
     connectivity = np.zeros((NUM_EDGE_TYPES, 3, 3), np.float32)
     connectivity[int(EdgeType.FRONTIER), 0, 1] = 1.0
     edges = jax.jit(fully_connected_edges)(jnp.asarray(connectivity), jnp.ones((3, 3, 2)))
-    module = GNN(8, 5, 1)
+    module = GNN(16, 5, 1)
     mask = jnp.ones(3, bool)
     context = jnp.ones(CONTEXT_DIM)
-    params = jax.jit(module.init)(jax.random.key(0), nodes, mask, edges, context)
+    params = invariants.random_params(module.init, nodes, mask, edges, context, seed=1)
     jacobian = jax.jit(jax.jacobian(lambda v: module.apply(params, v, mask, edges, context)))(nodes)  # [3, 5, 3, 4]
     moved = np.abs(np.asarray(jacobian)).sum(axis=(1, 3))  # [receiver, sender]
+    assert np.all(np.diag(moved) > 0)  # no dead unit hides a dependence
     assert moved[1, 0] > 0 and moved[0, 1] > 0
     assert moved[2, 0] == 0 and moved[2, 1] == 0 and moved[0, 2] == 0 and moved[1, 2] == 0
 
 
 def test_padding_leak_and_permutation_invariants(graph):
-    _, params, context, apply = make(graph, 2)
+    _, params, context, apply = make(2)
     fn = lambda g: apply(params, g, context)
     restrict = lambda out, n, e: out[:n]
     invariants.assert_padding_invariant(fn, graph, restrict)
@@ -125,8 +132,7 @@ def test_padding_leak_and_permutation_invariants(graph):
 
 
 def test_gradients_finite_and_reach_every_parameter(graph):
-    _, params, context, _ = make(graph, 2)
-    module = GNN(16, 8, 2)
+    module, params, context, _ = make(2)
     target = jnp.asarray(np.random.default_rng(0).normal(size=(graph.max_nodes, 8)), jnp.float32)
     noisy = invariants.fill_padding(graph, 4)  # NaN in padding must not poison gradients
 
@@ -138,8 +144,7 @@ def test_gradients_finite_and_reach_every_parameter(graph):
 
 
 def test_traces_once(graph):
-    _, params, context, _ = make(graph, 1)
-    module = GNN(16, 8, 1)
+    module, params, context, _ = make(1)
     fn = lambda p, g, c: module.apply(p, g.node_embedding, g.node_mask, edges_from_graph(g), c)
     others = [invariants.random_planner_graph(s, num_decisions=2) for s in (1, 2)]
     outs = invariants.assert_traces_once(fn, [(params, g, context) for g in [graph] + others])

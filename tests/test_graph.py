@@ -56,8 +56,9 @@ class ReferenceGraph:
 
     def visit(self, x, embedding):
         node = self.nodes[x]
+        node["embedding"] = np.asarray(embedding)
         if not node["visited"]:
-            node.update(visited=True, embedding=np.asarray(embedding))
+            node["visited"] = True
             for (s, d), (kind, feature, length) in list(self.edges.items()):
                 if d == x and kind == FRO:
                     self.edges[(s, d)] = (FWD, feature, length)
@@ -349,18 +350,19 @@ def test_visit_retypes_edges():
     def typed(g):
         g = jax.tree.map(np.asarray, g)
         vp = g.viewpoint
-        return {(int(vp[s]), int(vp[d]), int(t)) for s, d, t, m in zip(g.edge_src, g.edge_dst, g.edge_type, g.edge_mask) if m}
+        rows = zip(g.edge_src, g.edge_dst, g.edge_type, g.edge_mask)
+        return {(int(vp[s]), int(vp[d]), int(t)) for s, d, t, m in rows if m}
 
     assert typed(g) == {(0, 1, FWD), (1, 0, BWD), (0, 2, FWD), (2, 0, BWD), (1, 2, FWD), (2, 1, BWD), (1, 3, FRO)}
     np.testing.assert_array_equal(g.node_embedding[2], [8.0, 8.0])
     assert int(g.current) == 2
     before = g
-    g = visit(g, 0, jnp.full(2, -1.0))  # already visited: only `current` moves
+    g = visit(g, 0, jnp.full(2, -1.0))  # already visited: `current` moves, the embedding is refreshed
     assert int(g.current) == 0
-    invariants.assert_trees_close(
-        {k: v for k, v in invariants.graph_real_part(g).items() if k != "current"},
-        {k: v for k, v in invariants.graph_real_part(before).items() if k != "current"},
-    )
+    np.testing.assert_array_equal(g.node_embedding[0], [-1.0, -1.0])
+    moved = ("current", "node_embedding")
+    unchanged = lambda g: {k: v for k, v in invariants.graph_real_part(g).items() if k not in moved}
+    invariants.assert_trees_close(unchanged(g), unchanged(before))
     g = visit(g, 7, jnp.zeros(2))  # padding slot: no-op
     assert int(g.current) == 0 and int(g.num_nodes) == 4
 
@@ -420,7 +422,8 @@ def test_graph_ops_permutation_equivariant():
     inverse = np.argsort(perm)
     p_hops, p_mask = route(invariants.permute_graph(g, perm), inverse[int(g.current)], inverse[target], n)
     np.testing.assert_array_equal(p_mask, hop_mask)
-    np.testing.assert_array_equal(np.asarray(p_hops)[np.asarray(p_mask)], inverse[np.asarray(hops)[np.asarray(hop_mask)]])
+    p_hops, hops = np.asarray(p_hops), np.asarray(hops)
+    np.testing.assert_array_equal(p_hops[np.asarray(p_mask)], inverse[hops[np.asarray(hop_mask)]])
 
 
 def test_graph_ops_trace_once_and_batch():
