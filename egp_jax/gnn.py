@@ -112,6 +112,51 @@ def fully_connected_edges(connectivity: jax.Array, feature: jax.Array) -> EdgeLi
     )
 
 
+# Up to this many (edge, node) pairs, gathers from nodes and sums into nodes run as one-hot
+# matmuls. On CPU (and in batched vmaps) XLA's gather/scatter lowerings are serial loops, and the
+# backward pass of a gather is a scatter-add: a [B, E, N] one-hot contraction is several times
+# faster at the sizes of an R2R episode (N ~ 134, E ~ 266) and exact (one nonzero per row,
+# HIGHEST precision). Larger graphs (the scaling benchmark) keep O(N + E) index ops, so memory
+# stays linear in N + E.
+ONE_HOT_MAX_PAIRS = 1 << 17
+
+
+@struct.dataclass
+class Incidence:
+    """How an edge list's endpoints read from and write to node arrays (see ONE_HOT_MAX_PAIRS)."""
+
+    src: jax.Array  # [E] int32, in range
+    dst: jax.Array  # [E] int32, in range
+    src_one_hot: jax.Array | None  # [E, N] float32 (masked rows zero), or None for index ops
+    dst_one_hot: jax.Array | None  # [E, N] float32
+    num_nodes: int = struct.field(pytree_node=False)
+
+    @classmethod
+    def of(cls, edges: EdgeList, num_nodes: int) -> "Incidence":
+        src = jnp.where(edges.mask, jnp.clip(edges.src, 0, num_nodes - 1), 0).astype(jnp.int32)
+        dst = jnp.where(edges.mask, jnp.clip(edges.dst, 0, num_nodes - 1), 0).astype(jnp.int32)
+        if edges.src.shape[0] * num_nodes > ONE_HOT_MAX_PAIRS:
+            return cls(src, dst, None, None, num_nodes)
+        keep = edges.mask[:, None]
+        one_hot = lambda i: jnp.where(keep, jax.nn.one_hot(i, num_nodes, dtype=jnp.float32), 0.0)
+        return cls(src, dst, one_hot(src), one_hot(dst), num_nodes)
+
+    def gather(self, x: jax.Array, end: str) -> jax.Array:
+        """x [N, ...] -> [E, ...] at each edge's `end` ("src" or "dst"); masked edges read 0
+        in one-hot mode and node 0 in index mode (callers mask them either way)."""
+        index, one_hot = (self.src, self.src_one_hot) if end == "src" else (self.dst, self.dst_one_hot)
+        if one_hot is None:
+            return x[index]
+        return jnp.einsum("en,n...->e...", one_hot, x, precision=jax.lax.Precision.HIGHEST)
+
+    def scatter_sum(self, messages: jax.Array, end: str) -> jax.Array:
+        """messages [E, ...] -> [N, ...] summed at each edge's `end` (masked edges must be 0)."""
+        index, one_hot = (self.src, self.src_one_hot) if end == "src" else (self.dst, self.dst_one_hot)
+        if one_hot is None:
+            return jax.ops.segment_sum(messages, index, num_segments=self.num_nodes)
+        return jnp.einsum("en,e...->n...", one_hot, messages, precision=jax.lax.Precision.HIGHEST)
+
+
 class GNN(nn.Module):
     """GNN(G, r; K, d): input network, K typed message-passing steps, output map.
 
@@ -157,8 +202,7 @@ class GNN(nn.Module):
         nodes = jnp.where(node_mask[:, None], nodes, 0.0)
         feature = jnp.where(edges.mask[:, None], edges.feature, 0.0)
         weight = jnp.where(edges.mask[:, None], edges.weight, 0.0)
-        src = jnp.where(edges.mask, jnp.clip(edges.src, 0, num_nodes - 1), 0)
-        dst = jnp.where(edges.mask, jnp.clip(edges.dst, 0, num_nodes - 1), 0)
+        incidence = Incidence.of(edges, num_nodes)
 
         node_context = nn.Dense(d, use_bias=False, name="node_context", **dense)(context)
         h = act(nn.Dense(d, name="node_input", **dense)(nodes) + node_context[None, :])
@@ -173,15 +217,17 @@ class GNN(nn.Module):
             aggregator = nn.GRUCell(d, name="aggregator", **dense)
             of_m, of_mt = slice(0, num_types), slice(num_types, 2 * num_types)  # M types, Mᵀ types
 
-            def deliver(pre_activation, receivers):  # [E, F, d] -> [N, d] summed at the receivers
+            def deliver(pre_activation, end):  # [E, F, d] -> [N, d] summed at the receivers
                 message = jnp.einsum("ef,efd->ed", weight, act(pre_activation))
                 message = jnp.where(edges.mask[:, None], message, 0.0)
-                return jax.ops.segment_sum(message, receivers, num_segments=num_nodes)
+                return incidence.scatter_sum(message, end)
 
             for _ in range(self.num_steps):
                 as_receiver, as_sender = receiver(h), sender(h)  # [N, 2F, d]
-                at_dst = as_receiver[dst, of_m] + as_sender[src, of_m] + edge_term[:, of_m]
-                at_src = as_receiver[src, of_mt] + as_sender[dst, of_mt] + edge_term[:, of_mt]
-                h, _ = aggregator(h, deliver(at_dst, dst) + deliver(at_src, src))
+                at_dst = (incidence.gather(as_receiver[:, of_m], "dst") + incidence.gather(as_sender[:, of_m], "src")
+                          + edge_term[:, of_m])
+                at_src = (incidence.gather(as_receiver[:, of_mt], "src") + incidence.gather(as_sender[:, of_mt], "dst")
+                          + edge_term[:, of_mt])
+                h, _ = aggregator(h, deliver(at_dst, "dst") + deliver(at_src, "src"))
         out = nn.Dense(self.out_dim, use_bias=self.out_bias, name="output", **dense)(h)
         return jnp.where(node_mask[:, None], out, 0.0)

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from egp_jax.gnn import GNN, EdgeList, edges_from_graph, fully_connected_edges
+from egp_jax.gnn import GNN, EdgeList, Incidence, edges_from_graph, fully_connected_edges
 from egp_jax.graph import PlannerGraph
 from egp_jax.masking import LARGE_NEGATIVE, masked_softmax
 
@@ -127,8 +127,9 @@ def pool(assign: jax.Array, node_embedding: jax.Array, edges: EdgeList) -> Proxy
     Returns:
       The proxy graph.
     """
-    at_src = assign[edges.src]  # [E, N']
-    at_dst = assign[edges.dst]
+    incidence = Incidence.of(edges, assign.shape[0])
+    at_src = incidence.gather(assign, "src")  # [E, N']
+    at_dst = incidence.gather(assign, "dst")
     weight = jnp.where(edges.mask[:, None], edges.weight, 0.0)
     feature = jnp.where(edges.mask[:, None], edges.feature, 0.0)
     return ProxyGraph(

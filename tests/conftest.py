@@ -5,6 +5,7 @@ Rank promotion raises so that silent broadcasting bugs fail loudly (as equinox's
 import os
 import pathlib
 
+import egp_jax  # noqa: F401  (sets XLA_FLAGS before the backend starts)
 import jax
 import pytest
 
