@@ -25,6 +25,7 @@ import jax.numpy as jnp
 from flax import linen as nn
 from flax import struct
 
+from egp_jax.initializers import TORCH_RNN_INIT
 from egp_jax.masking import masked_softmax
 from egp_jax.planner import EGPPlanner, PlannerConfig
 from egp_jax.simulator import ANGLE_FEATURE_SIZE
@@ -81,7 +82,7 @@ class InstructionEncoder(nn.Module):
         cfg = self.config
         x = nn.Embed(cfg.vocab_size, cfg.embed_dim, name="embed")(tokens)
         length = jnp.sum(token_mask.astype(jnp.int32))
-        rnn = nn.RNN(nn.OptimizedLSTMCell(cfg.hidden_dim), return_carry=True, name="lstm")
+        rnn = nn.RNN(nn.OptimizedLSTMCell(cfg.hidden_dim, recurrent_kernel_init=TORCH_RNN_INIT), return_carry=True, name="lstm")
         (c_last, h_last), context = rnn(x[None], seq_lengths=length[None])
         context = jnp.where(token_mask[:, None], context[0], 0.0)
         h0 = jnp.tanh(nn.Dense(cfg.hidden_dim, name="init_h")(h_last[0]))
@@ -117,7 +118,7 @@ class CoGroundingDecoder(nn.Module):
         visual = vis_attn @ candidate_inputs  # [F + 128]
 
         cell_in = jnp.concatenate([text, visual, state.prev_action])
-        (c, h), _ = nn.OptimizedLSTMCell(cfg.hidden_dim, name="cell")((state.c, state.h), cell_in)
+        (c, h), _ = nn.OptimizedLSTMCell(cfg.hidden_dim, recurrent_kernel_init=TORCH_RNN_INIT, name="cell")((state.c, state.h), cell_in)
 
         query = jnp.concatenate([h, text])
         logits = cand @ nn.Dense(cfg.visual_dim, use_bias=False, name="action_query")(query)

@@ -44,6 +44,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from egp_jax.graph import NUM_EDGE_TYPES, PlannerGraph
+from egp_jax.initializers import TORCH_RNN_INIT
 
 
 @struct.dataclass
@@ -196,6 +197,7 @@ class GNN(nn.Module):
         """
         num_nodes = nodes.shape[0]
         num_types = edges.num_types
+        num_edges = edges.src.shape[0]
         d = self.hidden_dim
         act = self.activation
         dense = dict(dtype=self.dtype, param_dtype=self.param_dtype)
@@ -214,7 +216,7 @@ class GNN(nn.Module):
             edge_term = nn.DenseGeneral(shape, name="message_edge", **dense)(e1)  # [E, 2F, d]
             receiver = nn.DenseGeneral(shape, use_bias=False, name="message_receiver", **dense)
             sender = nn.DenseGeneral(shape, use_bias=False, name="message_sender", **dense)
-            aggregator = nn.GRUCell(d, name="aggregator", **dense)
+            aggregator = nn.GRUCell(d, recurrent_kernel_init=TORCH_RNN_INIT, name="aggregator", **dense)
             of_m, of_mt = slice(0, num_types), slice(num_types, 2 * num_types)  # M types, Mᵀ types
 
             def deliver(pre_activation, end):  # [E, F, d] -> [N, d] summed at the receivers
@@ -222,12 +224,27 @@ class GNN(nn.Module):
                 message = jnp.where(edges.mask[:, None], message, 0.0)
                 return incidence.scatter_sum(message, end)
 
+            # With one-hot incidence a gather costs E * N per feature, so on the agent's graph
+            # (E ~ 2N) it is cheaper to gather the d-dim node states and project on the edges
+            # than to project on the nodes and gather 2F * d features; on the small proxy graph
+            # (E = N'^2) the other order wins. Both orders compute the same messages.
+            project_on_edges = incidence.src_one_hot is not None and (
+                2 * num_edges * num_nodes * d + 4 * num_edges * d * 2 * num_types * d
+                < 4 * num_nodes * d * 2 * num_types * d + 4 * num_edges * num_nodes * num_types * d
+            )
             for _ in range(self.num_steps):
-                as_receiver, as_sender = receiver(h), sender(h)  # [N, 2F, d]
-                at_dst = (incidence.gather(as_receiver[:, of_m], "dst") + incidence.gather(as_sender[:, of_m], "src")
-                          + edge_term[:, of_m])
-                at_src = (incidence.gather(as_receiver[:, of_mt], "src") + incidence.gather(as_sender[:, of_mt], "dst")
-                          + edge_term[:, of_mt])
+                if project_on_edges:
+                    h_src, h_dst = incidence.gather(h, "src"), incidence.gather(h, "dst")  # [E, d]
+                    recv_dst, send_src = receiver(h_dst), sender(h_src)  # [E, 2F, d]
+                    recv_src, send_dst = receiver(h_src), sender(h_dst)
+                    at_dst = recv_dst[:, of_m] + send_src[:, of_m] + edge_term[:, of_m]
+                    at_src = recv_src[:, of_mt] + send_dst[:, of_mt] + edge_term[:, of_mt]
+                else:
+                    as_receiver, as_sender = receiver(h), sender(h)  # [N, 2F, d]
+                    at_dst = (incidence.gather(as_receiver[:, of_m], "dst")
+                              + incidence.gather(as_sender[:, of_m], "src") + edge_term[:, of_m])
+                    at_src = (incidence.gather(as_receiver[:, of_mt], "src")
+                              + incidence.gather(as_sender[:, of_mt], "dst") + edge_term[:, of_mt])
                 h, _ = aggregator(h, deliver(at_dst, "dst") + deliver(at_src, "src"))
         out = nn.Dense(self.out_dim, use_bias=self.out_bias, name="output", **dense)(h)
         return jnp.where(node_mask[:, None], out, 0.0)
