@@ -197,31 +197,38 @@ def init(
     )
 
 
-def _insert_route_edge(
+def _insert_route_star(
     distance: jax.Array, next_slot: jax.Array, real: jax.Array, visited: jax.Array,
-    u: jax.Array, v: jax.Array, length: jax.Array, active: jax.Array,
+    u: jax.Array, ends: jax.Array, lengths: jax.Array, active: jax.Array,
 ) -> tuple[jax.Array, jax.Array]:
-    """Relaxes every real pair through the new undirected edge u - v (exact in one pass).
+    """Relaxes every real pair through a star of new edges u - ends[k] (u visited), exactly.
 
-    A shortest route uses the new edge at most once: i ~> u - v ~> j or i ~> v - u ~> j, where
-    the pieces are old routes and u (v) may only be passed through when visited.
+    Equivalent to relaxing the edges one at a time, in O(D N + N^2) instead of O(D N^2): every
+    new route passes through u, so it is `i ~> u ~> j` with each half the best route to u that
+    may end with one new edge (`reach(v_k) + w_k`; a shortest route uses u once, so no more),
+    and u, being visited, may be passed through.
     """
-    slots = jnp.arange(distance.shape[0])
-
-    def reach(end):  # [N] route i ~> end, ending there (end itself needs no visit)
-        through = jnp.where(visited[end], distance[:, end], NO_ROUTE)
-        return jnp.where(slots == end, 0.0, through)
-
-    to_u, to_v = reach(u), reach(v)  # routes are symmetric: from_u == to_u
-    via_uv = to_u[:, None] + length + to_v[None, :]
-    via_vu = to_v[:, None] + length + to_u[None, :]
-    use_uv = via_uv <= via_vu
-    best = jnp.minimum(via_uv, via_vu)
-    improve = active & real[:, None] & real[None, :] & (best < distance)
-    first_hop_u = jnp.where(slots == u, v, next_slot[:, u])  # first hop of i ~> u - v
-    first_hop_v = jnp.where(slots == v, u, next_slot[:, v])
-    hop = jnp.where(use_uv, first_hop_u[:, None], first_hop_v[:, None])
-    return jnp.where(improve, best, distance), jnp.where(improve, hop, next_slot)
+    n = distance.shape[0]
+    slots = jnp.arange(n)
+    ends = jnp.clip(ends, 0, n - 1)
+    old_to_u = jnp.where(slots == u, 0.0, jnp.where(visited[u], distance[:, u], NO_ROUTE))  # [N]
+    # reach(v_k)[i]: i ~> v_k, which then steps to u; v_k is passed through unless i == v_k.
+    through_end = jnp.where(visited[ends][None, :], distance[:, ends], NO_ROUTE)  # [N, D]
+    reach = jnp.where(slots[:, None] == ends[None, :], 0.0, through_end)
+    via_new = jnp.where(active[None, :], reach + lengths[None, :], NO_ROUTE)  # [N, D]
+    k = jnp.argmin(via_new, axis=1)
+    best_new = jnp.take_along_axis(via_new, k[:, None], axis=1)[:, 0]
+    use_new = best_new < old_to_u
+    to_u = jnp.where(use_new, best_new, old_to_u)  # [N] routes are symmetric
+    end_k = ends[k]
+    first_hop_to_u = jnp.where(
+        use_new, jnp.where(slots == end_k, u, next_slot[slots, end_k]), next_slot[:, u]
+    )  # i != u: first hop of the best route i ~> u
+    first_hop_from_u = jnp.where(use_new, end_k, next_slot[u, :])  # first hop of u ~> j
+    via = to_u[:, None] + to_u[None, :]
+    improve = jnp.any(active) & real[:, None] & real[None, :] & (via < distance) & (slots[:, None] != slots[None, :])
+    hop = jnp.where((slots == u)[:, None], first_hop_from_u[None, :], first_hop_to_u[:, None])
+    return jnp.where(improve, via, distance), jnp.where(improve, hop, next_slot)
 
 
 def _relax_through(
@@ -380,12 +387,9 @@ def expand(
     distance = jnp.where(jnp.eye(n, dtype=bool) & new_nodes[:, None], 0.0, distance)
     next_slot = jnp.where(fresh, slots[:, None], graph.route_next)
 
-    def insert(carry, edge):
-        dist, nxt = carry
-        v, w, active = edge
-        return _insert_route_edge(dist, nxt, node_mask, visited, current, v, w, active), None
-
-    (distance, next_slot), _ = jax.lax.scan(insert, (distance, next_slot), (slot, length, admitted))
+    distance, next_slot = _insert_route_star(
+        distance, next_slot, node_mask, visited, current, slot, length, admitted
+    )
 
     return graph.replace(
         viewpoint=graph.viewpoint.at[node_index].set(viewpoint, mode="drop"),

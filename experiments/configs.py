@@ -44,9 +44,13 @@ R4R = replace(
     R2R, name="r4r", data=replace(R2R.data, dataset="R4R"), rollout=replace(R2R.rollout, max_decisions=20)
 )
 
+# The embedded default is sized for a 2-core CPU (`make train` in under 20 minutes): every
+# mechanism of the paper is on (graph-augmented supervision, multi-channel proxy
+# planning, graph jumps with decoder updates), with smaller widths and fewer channels/steps than
+# the r2r preset. The ablations below vary this preset one flag at a time.
 SYNTH_AGENT = AgentConfig(
-    embed_dim=128, hidden_dim=256, visual_dim=256, node_dim=128,
-    planner=PlannerConfig(num_proxies=6, pool_dim=32, plan_dim=128, pool_steps=3, plan_steps=3, num_channels=3),
+    embed_dim=64, hidden_dim=128, visual_dim=128, node_dim=64,
+    planner=PlannerConfig(num_proxies=6, pool_dim=16, plan_dim=64, pool_steps=2, plan_steps=2, num_channels=2),
 )
 
 SYNTH = Config(
@@ -55,7 +59,7 @@ SYNTH = Config(
     agent=SYNTH_AGENT,
     rollout=RolloutConfig(max_decisions=10, top_k=16),
     optim=OptimConfig(learning_rate=1e-3, grad_clip_norm=1.0),
-    batch_size=32,
+    batch_size=16,
     eval_batch_size=128,
     num_iterations=3000,
     eval_every=500,
