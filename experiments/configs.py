@@ -61,10 +61,10 @@ SYNTH = Config(
     optim=OptimConfig(learning_rate=1e-3, grad_clip_norm=1.0),
     batch_size=16,
     eval_batch_size=128,
-    num_iterations=3000,
-    eval_every=500,
-    log_every=25,
-    checkpoint_every=250,
+    num_iterations=800,
+    eval_every=200,
+    log_every=20,
+    checkpoint_every=100,
 )
 
 TINY = Config(
