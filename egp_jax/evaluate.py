@@ -3,13 +3,19 @@
 `evaluate_split` is the one loop every evaluation goes through (reference agents and trained
 models alike): fixed-size jitted batches (the last one padded and masked, so one compile serves
 the split), the jitted metrics, and the submission entries that the offline scorer accepts.
+
+A rollout function is either a plain function (compiled once per function object) or a
+`jax.tree_util.Partial` whose bound arguments are arrays, such as `model_rollout_fn`'s
+parameters: those are traced, so evaluating new parameters reuses the compiled rollout.
+`evaluate_run` restores a run folder's checkpoint and evaluates whole splits (`make eval`).
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import pathlib
-from typing import Callable
+from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -17,10 +23,12 @@ import numpy as np
 import tqdm
 
 from egp_jax import metrics as metrics_lib
-from egp_jax import reference_agents
+from egp_jax import parallel, reference_agents, rollout
 from egp_jax import trajectory as trajectory_lib
+from egp_jax.agent import Agent
 from egp_jax.data import DataConfig, Dataset, load_dataset
 from egp_jax.episodes import EpisodeBatch, EpisodeSet
+from egp_jax.rollout import Mode, RolloutConfig
 from egp_jax.trajectory import Trajectory
 from egp_jax.world import SimParams
 
@@ -47,17 +55,26 @@ def evaluate_split(
     key: jax.Array,
     max_episodes: int | None = None,
     progress: bool = True,
+    mesh: jax.sharding.Mesh | None = None,
 ) -> SplitResult:
     """Rolls `rollout_fn` out over a split in jitted batches and scores it (not jittable).
 
-    `rollout_fn` is jitted here once; every batch has `batch_size` rows (the last one padded
-    with copies of row 0 whose results are discarded), so the split compiles once.
+    Every batch has `batch_size` rows (the last one padded with copies of row 0 whose results
+    are discarded), so the split compiles once; see the module docstring for what is traced.
+
+    Args:
+      max_episodes: evaluate the first `max_episodes` episodes only.
+      mesh: data-parallel evaluation: batches sharded over its devices, the rollout function's
+        arrays and the world tables replicated; `batch_size` must split over the devices.
     """
     episodes: EpisodeSet = dataset.splits[split]
     n = len(episodes) if max_episodes is None else min(len(episodes), max_episodes)
-    step = jax.jit(
-        lambda sim_params, batch, k: _rollout_and_score(rollout_fn, sim_params, batch, k)
-    )
+    sim_params = dataset.sim_params
+    if mesh is not None:
+        parallel.check_batch_size(batch_size, mesh, "eval batch_size")
+        sim_params = parallel.replicate(sim_params, mesh)
+        if isinstance(rollout_fn, jax.tree_util.Partial):
+            rollout_fn = parallel.replicate(rollout_fn, mesh)
     per: dict[str, list[np.ndarray]] = {}
     submission: list[dict] = []
     keys = jax.random.split(key, max(1, -(-n // batch_size)))
@@ -65,7 +82,10 @@ def evaluate_split(
     for b, lo in enumerate(bar):
         rows = np.arange(lo, min(lo + batch_size, n))
         padded = np.concatenate([rows, np.zeros(batch_size - len(rows), np.int64)])
-        traj, stats = step(dataset.sim_params, episodes.batch(padded), keys[b])
+        batch = episodes.batch(padded)
+        if mesh is not None:
+            batch = parallel.shard_batch(batch, mesh)
+        traj, stats = _score_batch(rollout_fn, sim_params, batch, keys[b])
         stats = jax.device_get(stats)
         for name, value in stats.items():
             per.setdefault(name, []).append(np.asarray(value)[: len(rows)])
@@ -88,6 +108,15 @@ def _rollout_and_score(rollout_fn: RolloutFn, sim_params: SimParams, batch: Epis
     stats.update({f.name: getattr(m, f.name) for f in dataclasses.fields(m)})
     stats["trajectory_overflow"] = traj.overflow
     return traj, stats
+
+
+_score_traced = jax.jit(_rollout_and_score)  # rollout_fn is a Partial: its arrays are traced
+_score_static = jax.jit(_rollout_and_score, static_argnums=0)  # a plain function: part of the cache key
+
+
+def _score_batch(rollout_fn: RolloutFn, sim_params: SimParams, batch: EpisodeBatch, key: jax.Array):
+    fn = _score_traced if isinstance(rollout_fn, jax.tree_util.Partial) else _score_static
+    return fn(rollout_fn, sim_params, batch, key)
 
 
 def _summarize(per_episode: dict[str, np.ndarray], has_reference: np.ndarray) -> dict[str, float]:
@@ -129,7 +158,9 @@ def write_result(result: SplitResult, out_dir: str | pathlib.Path, prefix: str) 
     return {"submission": str(sub), "metrics": str(met)}
 
 
+@functools.lru_cache(maxsize=None)
 def reference_rollout_fn(kind: str, max_hops: int) -> RolloutFn:
+    """A reference agent as a `RolloutFn` (one function object per arguments: compiled once)."""
     agent = reference_agents.ReferenceAgent.parse(kind)
 
     def fn(sim_params: SimParams, batch: EpisodeBatch, key: jax.Array):
@@ -167,3 +198,77 @@ def run_reference_agent(
     pathlib.Path(out).parent.mkdir(parents=True, exist_ok=True)
     pathlib.Path(out).write_text(json.dumps(result.submission))
     return result.summary
+
+
+@functools.lru_cache(maxsize=None)
+def _model_rollout(agent: Agent, rollout_config: RolloutConfig):
+    """One function object per (agent, rollout config), so that jit caches hit across calls."""
+
+    def fn(params: Any, sim_params: SimParams, batch: EpisodeBatch, key: jax.Array):
+        out = rollout.rollout(agent, params, rollout_config, sim_params, batch, key, Mode.ARGMAX)
+        stats = {
+            "graph_overflow": out.graph_overflow,
+            "stopped": out.stopped,
+            "invalid_steps": out.num_invalid_steps,
+            "decisions": jnp.sum(out.active.astype(jnp.int32), axis=1),
+            "graph_nodes": jnp.max(out.num_nodes, axis=1),
+        }
+        return out.trajectory, stats
+
+    return fn
+
+
+def model_rollout_fn(agent: Agent, rollout_config: RolloutConfig, params: Any) -> RolloutFn:
+    """A trained agent's greedy (`Mode.ARGMAX`) rollout as a `RolloutFn` for `evaluate_split`.
+
+    Its statistics: `graph_overflow` and `stopped` (counted), `invalid_steps`, `decisions` and
+    `graph_nodes` (averaged) per episode. `params` are traced, not compiled in.
+    """
+    return jax.tree_util.Partial(_model_rollout(agent, rollout_config), params)
+
+
+def evaluate_run(
+    run_dir: str | pathlib.Path,
+    splits: str | Sequence[str] | None = None,
+    checkpoint: str | int = "best",
+    out_dir: str | pathlib.Path | None = None,
+    devices: int | None = None,
+    progress: bool = True,
+) -> dict[str, dict[str, float]]:
+    """`make eval`: restores a run's checkpoint and evaluates whole splits (not jittable).
+
+    Writes `<out_dir>/<name>_step<step>_<split>_submission.json` and `..._metrics.json` (default
+    `out_dir`: `<run_dir>/eval`) and prints the standard table.
+
+    Args:
+      splits: one name or several; default the run's evaluation splits.
+      checkpoint: "best", "latest" or a step number (see `egp_jax.train.load_run`).
+      devices: data-parallel devices (0 = all); default the run's.
+
+    Returns:
+      split -> summary (`egp_jax.metrics.SUMMARY_KEYS` plus rollout statistics and
+      `checkpoint_step`).
+    """
+    from egp_jax import train  # train imports this module
+
+    run_dir = pathlib.Path(run_dir)
+    if splits is None:
+        splits = list(train.read_run_config(run_dir).data.eval_splits)
+    elif isinstance(splits, str):
+        splits = [splits]
+    run = train.load_run(run_dir, list(splits), checkpoint=checkpoint, devices=devices)
+    cfg = run.config
+    fn = model_rollout_fn(run.agent, cfg.rollout, run.train_state.params)
+    key = jax.random.fold_in(jax.random.key(cfg.seed), 1)
+    out = pathlib.Path(out_dir) if out_dir is not None else run_dir / "eval"
+    summaries = {}
+    for split in splits:
+        result = evaluate_split(
+            fn, run.dataset, split, batch_size=cfg.eval_batch_size, key=key, progress=progress, mesh=run.mesh
+        )
+        result.summary["checkpoint_step"] = run.step
+        write_result(result, out, f"{cfg.name}_step{run.step}")
+        summaries[split] = result.summary
+    print(f"{run_dir} ({cfg.name}), checkpoint {checkpoint!s} = step {run.step}")
+    print(format_table(summaries))
+    return summaries

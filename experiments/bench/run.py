@@ -1,0 +1,912 @@
+"""`make bench`: speed, compile time, FLOP/s and memory scaling of egp_jax, measured side by side.
+
+    python -m experiments.bench.run --out runs/bench [--quick] [--data ../shared/data]
+
+Writes `<out>/results.json`, `<out>/scaling.png` and prints a table. Sections (see README.md
+beside this file for what each number means):
+
+* `machine`: CPU, cores, jax version, date, load average at start and end;
+* `matmul`: FLOP/s of a large jitted float32 matmul, the roofline's reference;
+* `flop_counting`: whether XLA's cost analysis counts a loop body once (it does here), which is
+  why FLOPs are counted from the jaxpr instead (`count_flops`, scan bodies times their length);
+* `rollout`: episodes/s of the jitted evaluation rollout against the host loop
+  (`experiments.bench.host_loop`) at several batch sizes, their ratio, agreement of their outputs,
+  compile times, FLOP/s;
+* `train`: the jitted train step (`egp_jax.train`) at batch 64 and a full training iteration at
+  batch 28 (batch assembly + step), compile time, FLOP/s;
+* `breakdown`: the pieces of one decision (and of the train step) timed alone under jit + vmap;
+* `scaling`: planner forward + backward time and compiled memory against graph capacity N,
+  proxy planning against `full_graph` planning.
+
+Every time is a median over repetitions run in this process; compared figures are measured
+alternately in one loop so that load from other jobs affects both alike. Repetitions stop early
+once a measurement has used its time budget (at least `min_reps` always run).
+Not jittable (a benchmark driver).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import faulthandler
+import json
+import math
+import os
+import pathlib
+import platform
+import statistics
+import sys
+import threading
+import time
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from egp_jax import graph as graph_lib
+from egp_jax import rollout as rollout_lib
+from egp_jax import simulator, supervision
+from egp_jax import train as train_lib
+from egp_jax.agent import Agent, AgentConfig, DecoderState
+from egp_jax.config import Config
+from egp_jax.data import Dataset, load_dataset
+from egp_jax.graph import NUM_EDGE_TYPES, PlannerGraph
+from egp_jax.masking import masked_log_softmax
+from egp_jax.planner import EGPPlanner, PlannerConfig
+from egp_jax.rollout import Mode, RolloutConfig
+from experiments import configs
+from experiments.bench.host_loop import HostLoopRollout
+
+# XLA's CPU runtime occasionally wedges here (jax 0.10.2): every thread idle, the computation
+# never finishing, seen at the first call of a freshly compiled rollout in three of ~15 runs,
+# with and without --xla_cpu_multi_thread_eigen=false. The watchdog restarts the benchmark,
+# which resumes after the sections it had finished.
+MAX_ATTEMPTS = 3
+PARTIAL_FILE = "results.partial.json"
+REPO = pathlib.Path(__file__).resolve().parents[2]
+DEFAULT_DATA = pathlib.Path(os.environ.get("EGP_SHARED_DATA", REPO.parent / "shared" / "data"))
+RESULT_KEYS = ("settings", "machine", "matmul", "flop_counting", "rollout", "train", "breakdown", "scaling", "targets")
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchSettings:
+    """What `make bench` measures and how often.
+
+    Attributes:
+      config: the run configuration whose sizes are measured (the `r2r` preset).
+      feature_size: synthetic view-feature size F (candidate inputs are F + 128).
+      split: the episodes rolled out (real R2R graphs).
+      rollout_batches: batch sizes of the throughput comparison.
+      train_batch: batch of the train-step measurement.
+      iteration_batch: batch of the full-training-iteration measurement (the original's 28).
+      breakdown_batch: batch at which the pieces of a decision are timed.
+      breakdown_decisions: decisions rolled out to reach a mid-episode graph for the breakdown.
+      scaling_sizes: graph capacities N (E = 2N) of the scaling curves.
+      scaling_batch: graphs per planner call in the scaling curves.
+      matmul_size: side of the square matmul of the roofline reference.
+      min_reps / max_reps: repetitions per measurement.
+      budget_s: seconds after which a measurement stops repeating (past min_reps).
+    """
+
+    config: Config
+    feature_size: int = 2048
+    split: str = "val_unseen"
+    rollout_batches: tuple[int, ...] = (1, 16, 64)
+    train_batch: int = 64
+    iteration_batch: int = 28
+    breakdown_batch: int = 16
+    breakdown_decisions: int = 5
+    scaling_sizes: tuple[int, ...] = (64, 128, 256, 512, 1024)
+    scaling_batch: int = 8
+    matmul_size: int = 2048
+    min_reps: int = 3
+    max_reps: int = 7
+    budget_s: float = 12.0
+
+
+def full_settings() -> BenchSettings:
+    return BenchSettings(config=configs.get("r2r"))
+
+
+def quick_settings() -> BenchSettings:
+    """Tiny sizes, one repetition: seconds, for the test of the harness itself."""
+    tiny = configs.get("tiny")
+    cfg = dataclasses.replace(tiny, rollout=dataclasses.replace(tiny.rollout, max_decisions=3))
+    return BenchSettings(
+        config=cfg, feature_size=16, rollout_batches=(2,), train_batch=2, iteration_batch=2,
+        breakdown_batch=2, breakdown_decisions=2, scaling_sizes=(16,), scaling_batch=2, matmul_size=128,
+        min_reps=1, max_reps=1, budget_s=0.0,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Timing and counting
+
+
+class Watchdog:
+    """Restarts the process (resuming, see `run`) when no measurement finishes for `timeout_s`:
+    an XLA hang would otherwise wait forever. After `MAX_ATTEMPTS` it gives up (exit code 3)."""
+
+    def __init__(self, timeout_s: float, restart_argv: list[str] | None, attempt: int):
+        self.timeout_s, self.last = timeout_s, time.monotonic()
+        self.restart_argv, self.attempt = restart_argv, attempt
+        threading.Thread(target=self._watch, daemon=True).start()
+
+    def tick(self) -> None:
+        self.last = time.monotonic()
+
+    def _watch(self) -> None:
+        while True:
+            time.sleep(min(10.0, self.timeout_s / 4))
+            if time.monotonic() - self.last > self.timeout_s:
+                print(f"experiments/bench/run.py: no progress for {self.timeout_s:.0f} s (an XLA CPU hang?), "
+                      f"attempt {self.attempt} of {MAX_ATTEMPTS}", file=sys.stderr, flush=True)
+                faulthandler.dump_traceback(all_threads=False)
+                sys.stdout.flush()
+                if self.restart_argv is not None and self.attempt < MAX_ATTEMPTS:
+                    argv = [sys.executable, "-m", "experiments.bench.run", *self.restart_argv,
+                            "--resume", "--attempt", str(self.attempt + 1)]
+                    os.execv(sys.executable, argv)
+                os._exit(3)
+
+
+_WATCHDOG: Watchdog | None = None
+
+
+def _tick() -> None:
+    if _WATCHDOG is not None:
+        _WATCHDOG.tick()
+
+
+def repeat(fns: dict[str, Callable[[], Any]], settings: BenchSettings, min_reps: int | None = None) -> dict[str, dict]:
+    """Times each blocking callable, alternately, `min_reps`..`max_reps` times.
+
+    Each callable first runs once untimed (first-call allocations), unless that call already
+    took over a second: then it counts as the first repetition. Repetitions stop once
+    `budget_s` is spent and `min_reps` (default `settings.min_reps`) are done.
+
+    Returns:
+      {name: {"median_s", "min_s", "times_s", "reps"}}.
+    """
+    min_reps = settings.min_reps if min_reps is None else min_reps
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    spent = 0.0
+    for name, fn in fns.items():
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        dt = time.perf_counter() - t0
+        _tick()
+        if dt > 1.0:
+            times[name].append(dt)
+            spent += dt
+    while True:
+        done = min(len(v) for v in times.values())
+        if done >= settings.max_reps or (done >= min_reps and spent >= settings.budget_s):
+            break
+        for name, fn in fns.items():
+            if len(times[name]) > done:
+                continue
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            dt = time.perf_counter() - t0
+            _tick()
+            times[name].append(dt)
+            spent += dt
+    return {k: {"median_s": statistics.median(v), "min_s": min(v), "times_s": v, "reps": len(v)}
+            for k, v in times.items()}
+
+
+def compile_timed(fn: Callable, *args) -> tuple[Any, dict[str, float]]:
+    """`jax.jit(fn).lower(*args).compile()` with its trace+lower and compile seconds."""
+    jitted = fn if hasattr(fn, "lower") else jax.jit(fn)
+    t0 = time.perf_counter()
+    lowered = jitted.lower(*args)
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    t2 = time.perf_counter()
+    _tick()
+    return compiled, {"lower_s": t1 - t0, "compile_s": t2 - t1, "total_s": t2 - t0}
+
+
+def xla_cost(compiled) -> dict[str, float]:
+    """XLA's cost analysis (a dict in this jax version; a one-element list in older ones)."""
+    cost = compiled.cost_analysis()
+    if isinstance(cost, (list, tuple)):
+        cost = cost[0] if cost else {}
+    return {k: float(cost.get(k, 0.0)) for k in ("flops", "transcendentals", "bytes accessed")}
+
+
+def memory_bytes(compiled) -> dict[str, int]:
+    """XLA's compiled memory analysis: temp, argument and output bytes and their sum."""
+    m = compiled.memory_analysis()
+    out = {"temp": int(m.temp_size_in_bytes), "argument": int(m.argument_size_in_bytes),
+           "output": int(m.output_size_in_bytes), "alias": int(m.alias_size_in_bytes)}
+    out["total"] = out["temp"] + out["argument"] + out["output"]
+    return out
+
+
+_ELEMENTWISE = frozenset(
+    "add sub mul div rem max min neg abs sign floor ceil round exp exp2 log log1p expm1 tanh logistic "
+    "sin cos tan atan2 asin acos atan sinh cosh asinh acosh atanh sqrt rsqrt cbrt pow integer_pow "
+    "square erf erfc erf_inv lgamma digamma is_finite nextafter select_n clamp eq ne lt le gt ge and or "
+    "not xor shift_left shift_right_logical shift_right_arithmetic population_count".split()
+)
+_REDUCTIONS = frozenset(
+    "reduce_sum reduce_max reduce_min reduce_prod reduce_and reduce_or argmax argmin cumsum cummax "
+    "cummin cumprod cumlogsumexp reduce_precision".split()
+)
+
+
+def _size(aval) -> int:
+    return int(np.prod(aval.shape)) if hasattr(aval, "shape") else 1
+
+
+def _sub_jaxprs(value) -> list:
+    if isinstance(value, jax.extend.core.ClosedJaxpr):
+        return [value.jaxpr]
+    if isinstance(value, jax.extend.core.Jaxpr):
+        return [value]
+    if isinstance(value, (tuple, list)):
+        return [j for v in value for j in _sub_jaxprs(v)]
+    return []
+
+
+def _count(jaxpr, totals: dict[str, float], weight: float) -> None:
+    for eqn in jaxpr.eqns:
+        name = eqn.primitive.name
+        if name == "dot_general":
+            (lc, _rc), (lb, _rb) = eqn.params["dimension_numbers"]
+            lhs, rhs = (v.aval.shape for v in eqn.invars)
+            batch = int(np.prod([lhs[i] for i in lb]))
+            contract = int(np.prod([lhs[i] for i in lc]))
+            lhs_free = int(np.prod(lhs)) // max(batch * contract, 1)
+            rhs_free = int(np.prod(rhs)) // max(batch * contract, 1)
+            totals["dot"] += weight * 2.0 * batch * contract * lhs_free * rhs_free
+        elif name in _ELEMENTWISE:
+            totals["elementwise"] += weight * sum(_size(v.aval) for v in eqn.outvars)
+        elif name in _REDUCTIONS:
+            totals["elementwise"] += weight * sum(_size(v.aval) for v in eqn.invars)
+        if name == "scan":
+            _count(eqn.params["jaxpr"].jaxpr, totals, weight * eqn.params["length"])
+        elif name == "while":
+            totals["while_loops"] += 1  # trip count unknown: counted once, flagged
+            for key in ("cond_jaxpr", "body_jaxpr"):
+                _count(eqn.params[key].jaxpr, totals, weight)
+        elif name == "cond":
+            branch_totals = []
+            for branch in eqn.params["branches"]:
+                t = {"dot": 0.0, "elementwise": 0.0, "while_loops": 0}
+                _count(branch.jaxpr, t, weight)
+                branch_totals.append(t)
+            worst = max(branch_totals, key=lambda t: t["dot"] + t["elementwise"])
+            for k in totals:
+                totals[k] += worst[k]
+        else:
+            for value in eqn.params.values():
+                for sub in _sub_jaxprs(value):
+                    _count(sub, totals, weight)
+
+
+def count_flops(fn: Callable, *args) -> dict[str, float]:
+    """FLOPs of `fn(*args)` counted on its jaxpr, scan bodies times their trip count.
+
+    A dot_general counts 2 * batch * contracted * free_lhs * free_rhs; elementwise ops one per
+    output element, reductions one per input element (as XLA's HloCostAnalysis); data movement
+    (gathers, scatters, slices, broadcasts) none. A `cond` counts its costliest branch; a
+    `while` loop (unknown trip count) is counted once and reported in `while_loops`.
+
+    Returns:
+      {"total", "dot", "elementwise", "while_loops"}.
+    """
+    closed = jax.make_jaxpr(fn)(*args)
+    totals = {"dot": 0.0, "elementwise": 0.0, "while_loops": 0}
+    _count(closed.jaxpr, totals, 1.0)
+    totals["total"] = totals["dot"] + totals["elementwise"]
+    return totals
+
+
+def check_flop_counting() -> dict[str, Any]:
+    """Does XLA's cost analysis multiply a scan body by its trip count? And does `count_flops`
+    agree with XLA on loop-free code? (A 64 x 64 matmul chain, scanned 1 and 10 times.)"""
+    x = jnp.ones((64, 64), jnp.float32)
+
+    def chain(length):
+        def f(x):
+            return jax.lax.scan(lambda c, _: (jnp.tanh(c @ x), None), x, None, length=length)[0]
+        return f
+
+    out = {}
+    for length in (1, 10):
+        compiled = jax.jit(chain(length)).lower(x).compile()
+        out[f"scan{length}"] = {"xla_flops": xla_cost(compiled)["flops"], "counted": count_flops(chain(length), x)["total"]}
+    out["xla_counts_loop_body_once"] = bool(math.isclose(out["scan10"]["xla_flops"], out["scan1"]["xla_flops"], rel_tol=0.01))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Sections
+
+
+def machine_info() -> dict[str, Any]:
+    cpu = "unknown"
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
+        "jax": jax.__version__, "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
+        "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"), "load_start": os.getloadavg(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
+
+
+def measure_matmul(settings: BenchSettings) -> dict[str, Any]:
+    n = settings.matmul_size
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    b = jax.random.normal(jax.random.key(1), (n, n), jnp.float32)
+    compiled, _ = compile_timed(jnp.matmul, a, b)
+    t = repeat({"matmul": lambda: compiled(a, b)}, dataclasses.replace(settings, min_reps=max(settings.min_reps, 5),
+                                                                         max_reps=max(settings.max_reps, 5)))["matmul"]
+    flops = 2.0 * n ** 3
+    return {"size": n, "flops": flops, **t, "flops_per_s": flops / t["median_s"]}
+
+
+@dataclasses.dataclass
+class Bench:
+    """What the sections share: the data, the agent, its parameters."""
+
+    settings: BenchSettings
+    cfg: Config
+    dataset: Dataset
+    agent: Agent
+    params: Any
+
+    @property
+    def episodes(self):
+        return self.dataset.splits[self.settings.split]
+
+    def batch(self, size: int, seed: int = 0):
+        rng = np.random.default_rng(seed)
+        return self.episodes.batch(np.sort(rng.choice(len(self.episodes), size=size, replace=False)))
+
+
+def setup(settings: BenchSettings, data_dir: pathlib.Path) -> Bench:
+    cfg = settings.config
+    data = dataclasses.replace(cfg.data, data_dir=str(data_dir), features="synthetic",
+                               feature_size=settings.feature_size, eval_splits=(settings.split,))
+    dataset = load_dataset(data, [settings.split])
+    cfg = dataclasses.replace(cfg, data=data, agent=dataclasses.replace(cfg.agent, vocab_size=len(dataset.vocab)))
+    agent = Agent(cfg.agent)
+    episode = jax.tree.map(lambda x: x[0], dataset.splits[settings.split].batch([0]))
+    params = rollout_lib.init_params(agent, cfg.rollout, dataset.sim_params, episode, jax.random.key(cfg.seed))
+    return Bench(settings, cfg, dataset, agent, params)
+
+
+def _agreement(ref, host) -> dict[str, float]:
+    """How far the host loop's outputs are from the jitted rollout's (should be identical)."""
+    same_traj = []
+    for b in range(ref.trajectory.mask.shape[0]):
+        r = np.asarray(ref.trajectory.viewpoint[b])[np.asarray(ref.trajectory.mask[b])]
+        h = host.trajectory.viewpoint[b][host.trajectory.mask[b]]
+        same_traj.append(r.shape == h.shape and bool(np.all(r == h)))
+    active = np.asarray(ref.active)
+    same_actions = np.all(np.where(active, np.asarray(ref.action), 0) == np.where(active, host.action, 0), axis=1)
+    both = np.asarray(ref.action_mask) & host.action_mask & same_actions[:, None, None] & active[..., None]
+    diff = np.abs(np.asarray(ref.logits) - host.logits)[both]
+    return {"same_trajectory": float(np.mean(same_traj)), "same_actions": float(np.mean(same_actions)),
+            "max_logit_diff": float(diff.max()) if diff.size else 0.0}
+
+
+def measure_rollout(bench: Bench) -> dict[str, Any]:
+    """Jitted evaluation rollout against the host loop, per batch size."""
+    cfg, agent, sp = bench.cfg, bench.agent, bench.dataset.sim_params
+    key = jax.random.key(1)
+    host = HostLoopRollout(agent, cfg.rollout, sp)
+
+    def jitted(params, sim_params, batch, key):
+        return rollout_lib.rollout(agent, params, cfg.rollout, sim_params, batch, key, Mode.ARGMAX)
+
+    out = {}
+    for size in bench.settings.rollout_batches:
+        batch = bench.batch(size)
+        compiled, compile_time = compile_timed(jitted, bench.params, sp, batch, key)
+        ref = jax.block_until_ready(compiled(bench.params, sp, batch, key))
+        t0 = time.perf_counter()
+        first = host(bench.params, batch)
+        host_first = time.perf_counter() - t0
+        t = repeat({"jit": lambda: compiled(bench.params, sp, batch, key),
+                    "host": lambda: host(bench.params, batch)}, bench.settings)
+        flops = count_flops(jitted, bench.params, sp, batch, key)
+        active = np.asarray(ref.active)
+        out[str(size)] = {
+            "batch": size,
+            "jit": {**t["jit"], "episodes_per_s": size / t["jit"]["median_s"]},
+            "host": {**t["host"], "episodes_per_s": size / t["host"]["median_s"],
+                     "first_call_s": host_first},
+            "speedup_jit_over_host": t["host"]["median_s"] / t["jit"]["median_s"],
+            "compile": compile_time,
+            "memory": memory_bytes(compiled),
+            "flops": flops, "xla_cost": xla_cost(compiled),
+            "flops_per_s": flops["total"] / t["jit"]["median_s"],
+            "agreement": _agreement(ref, first),
+            "mean_decisions": float(active.sum(1).mean()),
+            "mean_route_hops": float(np.asarray(ref.route_hops)[active].mean()) if active.any() else 0.0,
+            "max_route_hops": int(np.asarray(ref.route_hops).max()),
+            "max_nodes": int(np.asarray(ref.num_nodes).max()),
+        }
+    return out
+
+
+def measure_train(bench: Bench) -> dict[str, Any]:
+    """The jitted train step (egp_jax.train) at `train_batch`, and full iterations at `iteration_batch`."""
+    cfg, agent, sp, s = bench.cfg, bench.agent, bench.dataset.sim_params, bench.settings
+    optimizer = train_lib.make_optimizer(cfg.optim)
+    step_fn = train_lib.make_train_step(agent, cfg.rollout, cfg.optim)
+
+    def fresh_state():
+        return train_lib.TrainState(step=jnp.zeros((), jnp.int32), params=bench.params,
+                                    opt_state=optimizer.init(bench.params), key=jax.random.key(2))
+
+    out: dict[str, Any] = {}
+    batch = bench.batch(s.train_batch)
+    state = fresh_state()
+    compiled, compile_time = compile_timed(step_fn, state, sp, batch)
+    holder = {"state": state}
+
+    def one_step():
+        holder["state"], metrics = compiled(holder["state"], sp, batch)
+        return metrics
+
+    t = repeat({"step": one_step}, s)["step"]
+    flops = count_flops(step_fn, state, sp, batch)
+    out["step"] = {"batch": s.train_batch, **t, "compile": compile_time, "memory": memory_bytes(compiled),
+                   "flops": flops, "xla_cost": xla_cost(compiled), "flops_per_s": flops["total"] / t["median_s"]}
+
+    # The forward half alone (student-forced rollout + loss, no gradient): step - forward is the
+    # backward pass and the update.
+    def forward(params, sim_params, batch, key):
+        out = rollout_lib.rollout(agent, params, cfg.rollout, sim_params, batch, key, Mode.SAMPLE)
+        return rollout_lib.imitation_loss(out)
+
+    fwd_key = jax.random.key(4)
+    fwd, fwd_compile = compile_timed(forward, bench.params, sp, batch, fwd_key)
+    t = repeat({"forward": lambda: fwd(bench.params, sp, batch, fwd_key)}, s)["forward"]
+    out["forward"] = {"batch": s.train_batch, **t, "compile": fwd_compile,
+                      "flops": count_flops(forward, bench.params, sp, batch, fwd_key)}
+
+    # A full iteration as the training loop runs it: choose the episodes, assemble and transfer
+    # the batch, run the step; blocking on the metrics (the loop fetches them at log time).
+    episodes = bench.episodes
+    it_batch = episodes.batch(train_lib.batch_indices(cfg.seed, 0, len(episodes), s.iteration_batch))
+    it_state = fresh_state()
+    if s.iteration_batch == s.train_batch:
+        it_compiled, it_compile = compiled, compile_time  # the same program
+    else:
+        it_compiled, it_compile = compile_timed(step_fn, it_state, sp, it_batch)
+    holder = {"state": it_state, "step": 0}
+
+    def iteration():
+        idx = train_lib.batch_indices(cfg.seed, holder["step"], len(episodes), s.iteration_batch)
+        holder["state"], metrics = it_compiled(holder["state"], sp, episodes.batch(idx))
+        holder["step"] += 1
+        return metrics
+
+    t = repeat({"iteration": iteration}, s)["iteration"]
+    out["iteration"] = {"batch": s.iteration_batch, **t, "compile": it_compile}
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Breakdown: the pieces of a decision under jit + vmap
+
+
+def _mid_episode(bench: Bench, batch):
+    """Carries of `breakdown_decisions` decisions of the jitted rollout (a realistic graph)."""
+    cfg = dataclasses.replace(bench.cfg.rollout, max_decisions=bench.settings.breakdown_decisions)
+    cfg_full = bench.cfg.rollout
+    # Same capacity as the full rollout, fewer decisions.
+    cfg = dataclasses.replace(cfg, max_nodes=cfg_full.capacity[0], max_edges=cfg_full.capacity[1],
+                              max_route_hops=cfg_full.route_hops)
+    agent, sp = bench.agent, bench.dataset.sim_params
+    keys = jax.random.split(jax.random.key(3), batch.scan.shape[0])
+
+    @jax.jit
+    def run(params, sim_params, batch):
+        def one(e, k):
+            carry, _ = rollout_lib.rollout_episode(agent, params, cfg, sim_params, e, k, Mode.ARGMAX)
+            # The episode ended at its decision budget; un-end it so the pieces see a live state.
+            return carry._replace(sim_state=carry.sim_state.replace(ended=jnp.zeros((), bool)))
+
+        return jax.vmap(one)(batch, keys)
+
+    return run(bench.params, sp, batch)
+
+
+def measure_breakdown(bench: Bench) -> dict[str, Any]:
+    """Times each piece of `rollout.decision_step` (and the gradients of the network pieces)
+    alone, jitted and vmapped over `breakdown_batch` mid-episode states."""
+    s, cfg, agent, sp, params = bench.settings, bench.cfg.rollout, bench.agent, bench.dataset.sim_params, bench.params
+    batch = bench.batch(s.breakdown_batch, seed=1)
+    carry = jax.block_until_ready(_mid_episode(bench, batch))
+    text, _, _ = jax.jit(jax.vmap(lambda e: agent.apply({"params": params}, e.tokens, e.token_mask,
+                                                         method=Agent.encode)))(batch)
+    obs = jax.jit(jax.vmap(lambda st: simulator.observe(sp, st)))(carry.sim_state)
+    ctx_of = lambda p, e, t: rollout_lib._Context(agent, p, cfg, sp, e, t, Mode.ARGMAX)  # noqa: E731
+    step = jnp.int32(s.breakdown_decisions)
+
+    def v(fn):
+        return lambda *args: jax.vmap(fn)(*args)
+
+    def vp(fn):  # parameters first, shared by the batch
+        return lambda p, *args: jax.vmap(lambda *a: fn(p, *a))(*args)
+
+    def decode(p, dec, t, e, o):
+        return rollout_lib._decode(ctx_of(p, e, t), dec, o)
+
+    def embed(p, dec, t, e, o):
+        _, out = rollout_lib._decode(ctx_of(p, e, t), dec, o)
+        return rollout_lib._node_embeddings(ctx_of(p, e, t), o, out)
+
+    dec_out = jax.jit(vp(decode))(params, carry.decoder, text, batch, obs)[1]
+    loc, cand = jax.jit(vp(lambda p, t, e, o, out: rollout_lib._node_embeddings(ctx_of(p, e, t), o, out)))(
+        params, text, batch, obs, dec_out)
+
+    def graph_update(g, st, o, out, loc, cand):
+        here, _ = graph_lib.find_slot(g, st.viewpoint)
+        g = graph_lib.visit(g, here, loc)
+        return graph_lib.expand(g, o.candidates, o.candidate_mask, cand, o.candidate_angles,
+                                o.candidate_distance, out.local_logits, cfg.top_k, step)
+
+    graph = jax.jit(v(graph_update))(carry.graph, carry.sim_state, obs, dec_out, loc, cand)
+    context = jnp.concatenate([dec_out.h, dec_out.text_context], axis=-1)
+
+    def plan(p, g, r):
+        return agent.apply({"params": p}, g, r, method=Agent.plan).logits
+
+    logits = jax.jit(vp(plan))(params, graph, context)
+    action_mask = graph.valid_action_mask
+
+    def routes(g):
+        return jax.vmap(lambda t: graph_lib.route(g, g.current, t, cfg.route_hops))(jnp.arange(g.max_nodes))
+
+    def target(g, st, e, dtw, am):
+        rts, rmask = routes(g)
+        inputs = supervision.TargetInputs(
+            action_mask=am, current=g.current, node_viewpoint=g.viewpoint, route_distance=g.route_distance[g.current],
+            route_viewpoints=g.viewpoint[rts], route_mask=rmask, distances=sp.distances[st.scan], path=e.path,
+            path_mask=e.path_mask, goal=e.goal, dtw_row=dtw)
+        return supervision.target(cfg.supervision, inputs)
+
+    def target_only(g, st, e, dtw, am, rts, rmask):
+        inputs = supervision.TargetInputs(
+            action_mask=am, current=g.current, node_viewpoint=g.viewpoint, route_distance=g.route_distance[g.current],
+            route_viewpoints=g.viewpoint[rts], route_mask=rmask, distances=sp.distances[st.scan], path=e.path,
+            path_mask=e.path_mask, goal=e.goal, dtw_row=dtw)
+        return supervision.target(cfg.supervision, inputs)
+
+    rts, rmask = jax.jit(v(routes))(graph)
+    action = jnp.argmax(logits, axis=-1).astype(jnp.int32)
+
+    def walk(p, c, t, e, hops, mask):
+        return rollout_lib.walk_route(ctx_of(p, e, t), c, hops, mask)
+
+    def walk_no_updates(p, c, t, e, hops, mask):
+        ctx = rollout_lib._Context(agent, p, dataclasses.replace(cfg, update_along_route=False), sp, e, t, Mode.ARGMAX)
+        return rollout_lib.walk_route(ctx, c, hops, mask)
+
+    moved = carry._replace(graph=graph)
+    take = lambda x: jnp.take_along_axis(x, action[:, None, None], axis=1)[:, 0]  # noqa: E731
+    hops, hop_mask = take(rts), take(rmask) & (action != graph.current)[:, None]
+
+    def decision(p, c, t, e):
+        return rollout_lib.decision_step(ctx_of(p, e, t), c, step)
+
+    def grad_decode(p, dec, t, e, o):
+        return jax.grad(lambda q: jnp.sum(jax.vmap(lambda d, tt, ee, oo: decode(q, d, tt, ee, oo)[0].h)(dec, t, e, o)))(p)
+
+    def grad_plan(p, g, r):
+        return jax.grad(lambda q: jnp.sum(jax.vmap(lambda gg, rr: plan(q, gg, rr))(g, r)
+                                          * jax.nn.one_hot(0, g.max_nodes)[None, :]))(p)
+
+    pieces = {
+        "observe": (v(lambda st: simulator.observe(sp, st)), (carry.sim_state,)),
+        "decode (decoder step)": (vp(decode), (params, carry.decoder, text, batch, obs)),
+        "decode + embed_nodes": (vp(embed), (params, carry.decoder, text, batch, obs)),
+        "graph visit + expand": (v(graph_update), (carry.graph, carry.sim_state, obs, dec_out, loc, cand)),
+        "planner": (vp(plan), (params, graph, context)),
+        "routes (all slots)": (v(routes), (graph,)),
+        "supervision target (given routes)": (v(target_only), (graph, carry.sim_state, batch, carry.dtw_row,
+                                                               action_mask, rts, rmask)),
+        "routes + supervision target": (v(target), (graph, carry.sim_state, batch, carry.dtw_row, action_mask)),
+        "walk_route, no decoder updates": (vp(walk_no_updates), (params, moved, text, batch, hops, hop_mask)),
+        "walk_route, with decoder updates": (vp(walk), (params, moved, text, batch, hops, hop_mask)),
+        "decision_step (whole)": (vp(decision), (params, carry, text, batch)),
+        "grad: decode (decoder step)": (grad_decode, (params, carry.decoder, text, batch, obs)),
+        "grad: planner": (grad_plan, (params, graph, context)),
+    }
+    out = {"batch": s.breakdown_batch, "num_route_updates": cfg.num_route_updates,
+           "mean_nodes": float(jnp.mean(graph.num_nodes)), "pieces": {}}
+    for name, (fn, args) in pieces.items():
+        compiled, compile_time = compile_timed(fn, *args)
+        t = repeat({name: lambda: compiled(*args)}, dataclasses.replace(s, budget_s=min(s.budget_s, 2.0)))[name]
+        flops = count_flops(fn, *args)
+        out["pieces"][name] = {**t, "compile_s": compile_time["total_s"], "flops": flops["total"],
+                               "flops_per_s": flops["total"] / t["median_s"]}
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Scaling with graph capacity
+
+
+def random_graph_arrays(num_graphs: int, n: int, e: int, node_dim: int, edge_dim: int, seed: int = 0) -> dict:
+    """Random graphs filled to capacity ([B, ...] NumPy): half the nodes visited, every edge real."""
+    rng = np.random.default_rng(seed)
+    src = rng.integers(0, n, size=(num_graphs, e))
+    dst = (src + rng.integers(1, n, size=(num_graphs, e))) % n  # no self loops
+    visited = np.zeros((num_graphs, n), bool)
+    visited[:, : n // 2] = True
+    return {
+        "node_mask": np.ones((num_graphs, n), bool), "visited": visited,
+        "node_embedding": rng.normal(size=(num_graphs, n, node_dim)).astype(np.float32),
+        "edge_src": src.astype(np.int32), "edge_dst": dst.astype(np.int32),
+        "edge_type": rng.integers(0, NUM_EDGE_TYPES, size=(num_graphs, e)).astype(np.int32),
+        "edge_feature": rng.normal(size=(num_graphs, e, edge_dim)).astype(np.float32),
+        "edge_mask": np.ones((num_graphs, e), bool), "current": np.zeros((num_graphs,), np.int32),
+    }
+
+
+def _planner_graph(a: dict) -> PlannerGraph:
+    """One graph from the arrays (the planner ignores the route tables: built here, compiled away)."""
+    n, e = a["node_mask"].shape[-1], a["edge_src"].shape[-1]
+    return PlannerGraph(
+        viewpoint=jnp.zeros((n,), jnp.int32), node_mask=a["node_mask"], visited=a["visited"],
+        node_embedding=a["node_embedding"], step_added=jnp.zeros((n,), jnp.int32), edge_src=a["edge_src"],
+        edge_dst=a["edge_dst"], edge_type=a["edge_type"], edge_feature=a["edge_feature"],
+        edge_length=jnp.zeros((e,), jnp.float32), edge_mask=a["edge_mask"],
+        route_distance=jnp.zeros((n, n), jnp.float32), route_next=jnp.zeros((n, n), jnp.int32),
+        current=a["current"], overflow=jnp.zeros((), bool), num_dropped=jnp.zeros((), jnp.int32),
+    )
+
+
+def measure_scaling(bench: Bench) -> dict[str, Any]:
+    """Planner forward + backward (gradient of a cross-entropy on its logits) against N."""
+    s, agent_cfg = bench.settings, bench.cfg.agent
+    context_dim = 2 * agent_cfg.hidden_dim
+    out: dict[str, Any] = {"batch": s.scaling_batch, "edges_per_node": 2, "proxy": [], "full_graph": []}
+    for mode in ("proxy", "full_graph"):
+        planner = EGPPlanner(dataclasses.replace(agent_cfg.planner, full_graph=mode == "full_graph"))
+        for n in s.scaling_sizes:
+            e = 2 * n
+            arrays = random_graph_arrays(s.scaling_batch, n, e, agent_cfg.node_dim, agent_cfg.edge_dim)
+            context = np.random.default_rng(1).normal(size=(s.scaling_batch, context_dim)).astype(np.float32)
+            params = jax.jit(planner.init)(jax.random.key(0), _planner_graph(jax.tree.map(lambda x: x[0], arrays)),
+                                           context[0])["params"]
+
+            def loss(p, arrays, context):
+                logits = jax.vmap(lambda a, r: planner.apply({"params": p}, _planner_graph(a), r).logits)(arrays, context)
+                mask = arrays["node_mask"] & ~arrays["visited"]
+                logp = masked_log_softmax(logits, mask)
+                return -jnp.mean(logp[:, -1])
+
+            fn = jax.value_and_grad(loss)
+            compiled, compile_time = compile_timed(fn, params, arrays, context)
+            # One repetition suffices for the slow points (full_graph at large N).
+            t = repeat({"fb": lambda: compiled(params, arrays, context)}, s, min_reps=1)["fb"]
+            out[mode].append({"nodes": n, "edges": e, **t, "compile_s": compile_time["total_s"],
+                              "memory": memory_bytes(compiled), "flops": count_flops(fn, params, arrays, context)["total"]})
+    for mode in ("proxy", "full_graph"):
+        rows = out[mode]
+        if rows:
+            base = rows[0]
+            for r in rows:
+                r["time_ratio_to_smallest"] = r["median_s"] / base["median_s"]
+                r["memory_per_node_edge"] = r["memory"]["total"] / (r["nodes"] + r["edges"])
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Report
+
+
+def targets(results: dict) -> dict[str, Any]:
+    """The issue's targets, each with the measured value and whether it holds."""
+    out = {}
+    it = results["train"]["iteration"]["median_s"]
+    out["iteration_b28_s <= 0.55"] = {"value": it, "holds": it <= 0.55}
+    frac = results["train"]["step"]["flops_per_s"] / results["matmul"]["flops_per_s"]
+    out["train_step_fraction_of_matmul >= 0.25"] = {"value": frac, "holds": frac >= 0.25}
+    ratios = [results["rollout"][k]["speedup_jit_over_host"] for k in sorted(results["rollout"], key=int)]
+    out["jit_beats_host_at_every_batch, growing"] = {
+        "value": ratios, "holds": all(r > 1 for r in ratios) and all(b > a for a, b in zip(ratios, ratios[1:]))}
+    c = results["train"]["step"]["compile"]["total_s"]
+    out["train_step_compile_s < 30"] = {"value": c, "holds": c < 30}
+    worst = max(results["rollout"][k]["compile"]["total_s"] for k in results["rollout"])
+    out["rollout_compile_s < 20 (worst batch)"] = {"value": worst, "holds": worst < 20}
+    proxy = results["scaling"]["proxy"]
+    if len(proxy) > 1:
+        r = proxy[-1]["median_s"] / proxy[0]["median_s"]
+        out[f"proxy_time_N{proxy[-1]['nodes']} / N{proxy[0]['nodes']} <= 3"] = {"value": r, "holds": r <= 3}
+        per = [p["memory_per_node_edge"] for p in proxy]
+        out["proxy_memory_at_most_linear (bytes per N+E not growing)"] = {
+            "value": per, "holds": per[-1] <= 1.1 * per[0]}
+    return out
+
+
+def format_table(results: dict) -> str:
+    lines = []
+    m = results["machine"]
+    lines.append(f"machine: {m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']}), {m['date']}")
+    lines.append(f"load average at start {m['load_start']}, at end {m.get('load_end')}")
+    mm = results["matmul"]
+    lines.append(f"matmul {mm['size']}^3 f32: {mm['flops_per_s'] / 1e9:.1f} GFLOP/s (median {mm['median_s'] * 1e3:.1f} ms)")
+    lines.append("")
+    lines.append("rollout (Mode.ARGMAX)   jit ep/s   host ep/s   jit/host   compile s   GFLOP/s  %matmul  same traj")
+    for k in sorted(results["rollout"], key=int):
+        r = results["rollout"][k]
+        lines.append(
+            f"  batch {k:>4}            {r['jit']['episodes_per_s']:8.2f}   {r['host']['episodes_per_s']:9.2f}"
+            f"   {r['speedup_jit_over_host']:8.2f}   {r['compile']['total_s']:9.1f}   {r['flops_per_s'] / 1e9:7.2f}"
+            f"  {100 * r['flops_per_s'] / mm['flops_per_s']:6.1f}%  {100 * r['agreement']['same_trajectory']:6.1f}%")
+    tr = results["train"]
+    st, it = tr["step"], tr["iteration"]
+    lines.append("")
+    lines.append(f"train step batch {st['batch']}: {st['median_s']:.3f} s, compile {st['compile']['total_s']:.1f} s, "
+                 f"{st['flops']['total'] / 1e9:.1f} GFLOP -> {st['flops_per_s'] / 1e9:.2f} GFLOP/s "
+                 f"({100 * st['flops_per_s'] / mm['flops_per_s']:.1f}% of matmul)")
+    fw = tr["forward"]
+    lines.append(f"  of which forward (rollout SAMPLE + loss): {fw['median_s']:.3f} s, compile {fw['compile']['total_s']:.1f} s, "
+                 f"{fw['flops']['total'] / 1e9:.1f} GFLOP")
+    lines.append(f"full training iteration batch {it['batch']}: {it['median_s']:.3f} s (compile {it['compile']['total_s']:.1f} s)")
+    bd = results["breakdown"]
+    if bd:
+        lines.append("")
+        lines.append(f"breakdown (batch {bd['batch']}, jit + vmap, ~{bd['mean_nodes']:.0f} graph nodes, "
+                     f"{bd['num_route_updates']} route updates)      ms      compile s   GFLOP/s")
+        for name, p in bd["pieces"].items():
+            lines.append(f"  {name:<40} {p['median_s'] * 1e3:9.2f}   {p['compile_s']:8.1f}   {p['flops_per_s'] / 1e9:7.2f}")
+    sc = results["scaling"]
+    lines.append("")
+    lines.append(f"scaling (planner fwd+bwd, batch {sc['batch']}, E = 2N)   N      ms     MiB   t/t(N0)")
+    for mode in ("proxy", "full_graph"):
+        for r in sc[mode]:
+            lines.append(f"  {mode:<42} {r['nodes']:5d} {r['median_s'] * 1e3:8.1f} {r['memory']['total'] / 2 ** 20:7.1f}"
+                         f"   {r['time_ratio_to_smallest']:6.2f}")
+    lines.append("")
+    lines.append("targets")
+    for name, t in results["targets"].items():
+        value = t["value"]
+        shown = ", ".join(f"{x:.3g}" for x in value) if isinstance(value, list) else f"{value:.3g}"
+        lines.append(f"  [{'ok' if t['holds'] else 'MISS'}] {name}: {shown}")
+    return "\n".join(lines)
+
+
+def plot_scaling(scaling: dict, path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_t, ax_m) = plt.subplots(1, 2, figsize=(10, 4))
+    for mode, style in (("proxy", "o-"), ("full_graph", "s--")):
+        rows = scaling[mode]
+        if not rows:
+            continue
+        n = [r["nodes"] for r in rows]
+        ax_t.plot(n, [r["median_s"] * 1e3 for r in rows], style, label=mode)
+        ax_m.plot(n, [r["memory"]["total"] / 2 ** 20 for r in rows], style, label=mode)
+    for ax, label in ((ax_t, "forward + backward (ms)"), (ax_m, "compiled memory (MiB)")):
+        ax.set_xscale("log", base=2)
+        ax.set_yscale("log")
+        ax.set_xlabel("graph capacity N (E = 2N)")
+        ax.set_ylabel(label)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+    fig.suptitle(f"EGP planner scaling, batch {scaling['batch']}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        return value.item()
+    return value
+
+
+def run(settings: BenchSettings, out_dir: pathlib.Path, data_dir: pathlib.Path,
+        sections: Sequence[str] = ("rollout", "train", "breakdown", "scaling"), resume: bool = False) -> dict:
+    """Runs the benchmark and writes `results.json` and `scaling.png` into `out_dir` (not jittable).
+
+    Each finished section is saved to `<out_dir>/results.partial.json`; with `resume`, the
+    sections found there (from a run with the same settings) are kept instead of re-measured.
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    partial_path = out_dir / PARTIAL_FILE
+    t0 = time.perf_counter()
+    results: dict[str, Any] = {"machine": machine_info()}
+    done: dict[str, Any] = {}
+    if resume and partial_path.is_file():
+        saved = json.loads(partial_path.read_text())
+        if saved.get("settings_name") == settings.config.name and saved.get("quick") == (settings.max_reps == 1):
+            done = saved.get("sections", {})
+            results["machine"]["resumed_sections"] = sorted(done)
+            results["machine"]["load_start"] = saved.get("load_start", results["machine"]["load_start"])
+    partial = {"settings_name": settings.config.name, "quick": settings.max_reps == 1,
+               "load_start": results["machine"]["load_start"], "sections": dict(done)}
+    results["settings"] = {
+        "config": settings.config.name, "feature_size": settings.feature_size, "split": settings.split,
+        "rollout_batches": settings.rollout_batches, "train_batch": settings.train_batch,
+        "iteration_batch": settings.iteration_batch, "breakdown_batch": settings.breakdown_batch,
+        "scaling_sizes": settings.scaling_sizes, "scaling_batch": settings.scaling_batch,
+        "min_reps": settings.min_reps, "max_reps": settings.max_reps, "budget_s": settings.budget_s,
+        "data_dir": str(data_dir),
+    }
+    results["matmul"] = measure_matmul(settings)
+    _tick()
+    results["flop_counting"] = check_flop_counting()
+    bench = setup(settings, data_dir)
+    _tick()
+    print(f"[bench] setup done at {time.perf_counter() - t0:.0f} s", flush=True)
+    results["settings"]["capacity"] = bench.cfg.rollout.capacity
+    results["settings"]["candidate_input_size"] = bench.dataset.sim_params.feature_size + simulator.ANGLE_FEATURE_SIZE
+    measure = {"rollout": measure_rollout, "train": measure_train, "breakdown": measure_breakdown,
+               "scaling": measure_scaling}
+    for name in ("rollout", "train", "breakdown", "scaling"):
+        if name in done:
+            results[name] = done[name]
+            continue
+        results[name] = _jsonable(measure[name](bench)) if name in sections else {}
+        partial["sections"][name] = results[name]
+        partial_path.write_text(json.dumps(partial))
+        print(f"[bench] {name} done at {time.perf_counter() - t0:.0f} s", flush=True)
+    results["machine"]["load_end"] = os.getloadavg()
+    results["machine"]["bench_wall_s"] = time.perf_counter() - t0
+    results["targets"] = targets(results) if {"rollout", "train", "scaling"} <= set(sections) else {}
+    results = _jsonable(results)
+    (out_dir / "results.json").write_text(json.dumps(results, indent=2, sort_keys=True))
+    partial_path.unlink(missing_ok=True)
+    if results["scaling"]:
+        plot_scaling(results["scaling"], out_dir / "scaling.png")
+    return results
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", default="runs/bench", help="output folder (results.json, scaling.png)")
+    parser.add_argument("--quick", action="store_true", help="tiny sizes, one repetition (tests the harness)")
+    parser.add_argument("--data", default=str(DEFAULT_DATA), help="the real R2R data folder (connectivity/, R2R/)")
+    parser.add_argument("--sections", default="rollout,train,breakdown,scaling",
+                        help="comma-separated subset of rollout,train,breakdown,scaling")
+    parser.add_argument("--hang-timeout", type=float, default=300.0,
+                        help="seconds without a finished measurement before restarting (XLA hangs)")
+    parser.add_argument("--resume", action="store_true", help=f"reuse the finished sections in <out>/{PARTIAL_FILE}")
+    parser.add_argument("--attempt", type=int, default=1, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    global _WATCHDOG
+    raw = list(sys.argv[1:] if argv is None else argv)
+    # Restarting re-runs this module: only when it is the program (not when called from a test).
+    restart = [a for a in raw if a not in ("--resume",)] if argv is None else None
+    if restart is not None and "--attempt" in restart:
+        i = restart.index("--attempt")
+        del restart[i : i + 2]
+    _WATCHDOG = Watchdog(args.hang_timeout, restart, args.attempt)
+    settings = quick_settings() if args.quick else full_settings()
+    sections = tuple(s for s in args.sections.split(",") if s)
+    results = run(settings, pathlib.Path(args.out), pathlib.Path(args.data), sections, resume=args.resume)
+    print(format_table(results) if {"rollout", "train", "scaling"} <= set(sections) else json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

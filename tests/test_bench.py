@@ -1,0 +1,105 @@
+"""The benchmark harness: the host-loop rollout equals the jitted one; `--quick` runs end to end.
+
+No timing is asserted here: speed is what `make bench` reports, not what a test decides.
+"""
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from egp_jax import rollout as rollout_lib
+from egp_jax.agent import Agent, AgentConfig
+from egp_jax.episodes import build_episodes
+from egp_jax.planner import PlannerConfig
+from egp_jax.rollout import Mode, RolloutConfig
+from egp_jax.supervision import Supervision
+from egp_jax.tokenizer import Vocabulary
+from egp_jax.world import World
+from experiments.bench import run as bench_run
+from experiments.bench.host_loop import HostLoopRollout
+from tests import grid_world
+
+TINY_AGENT = AgentConfig(
+    embed_dim=8, hidden_dim=16, visual_dim=16, node_dim=8,
+    planner=PlannerConfig(num_proxies=3, pool_dim=8, plan_dim=8, pool_steps=1, plan_steps=1, num_channels=2),
+)
+BATCH = 12
+
+
+@pytest.fixture(scope="module")
+def jittered_world():
+    """The grid scans with jittered positions: on an exact grid, equal-length routes tie, and the
+    two implementations may break ties differently (both correctly)."""
+    rng = np.random.default_rng(0)
+
+    def jitter(g):
+        noise = rng.normal(scale=0.3, size=g.positions.shape) * np.array([1.0, 1.0, 0.1])
+        return dataclasses.replace(g, positions=g.positions + noise)
+
+    world = World.from_graphs([jitter(grid_world.grid_graph("gridA", 3, 4)), jitter(grid_world.grid_graph("gridB", 4, 4))])
+    vocab = Vocabulary.build(grid_world.WORDS, min_count=1)
+    episodes = build_episodes(grid_world.episodes_entries(world, BATCH), world, vocab, max_tokens=12, max_path_len=6)
+    return world, world.sim_params(grid_world.random_features(world, 8)), vocab, episodes
+
+
+CASES = {
+    # the default: nDTW supervision, decoder updated on every intermediate hop of a jump
+    "ndtw_all_updates": RolloutConfig(max_decisions=6, top_k=16),
+    # top-3 expansion, one route update, shortest-path targets, a capacity that overflows
+    "shortest_topk3_overflow": RolloutConfig(max_decisions=6, top_k=3, max_route_updates=1, max_nodes=9, max_edges=12,
+                                             supervision=Supervision.SHORTEST),
+}
+
+
+@pytest.mark.parametrize("config", list(CASES.values()), ids=list(CASES))
+def test_host_loop_matches_jitted_rollout(jittered_world, config):
+    world, sim_params, vocab, episodes = jittered_world
+    agent = Agent(dataclasses.replace(TINY_AGENT, vocab_size=len(vocab)))
+    batch = episodes.batch(np.arange(BATCH))
+    params = rollout_lib.init_params(agent, config, sim_params, jax.tree.map(lambda x: x[0], batch), jax.random.key(0))
+    ref = jax.device_get(jax.jit(
+        lambda p, b: rollout_lib.rollout(agent, p, config, sim_params, b, jax.random.key(1), Mode.ARGMAX))(params, batch))
+    host = HostLoopRollout(agent, config, sim_params)(params, batch)
+
+    active = ref.active
+    assert active.any() and ref.route_hops.max() >= 2  # jumps with intermediate hops are exercised
+    np.testing.assert_array_equal(host.active, active)
+    for name in ("action", "target", "route_hops", "num_nodes", "stop"):
+        np.testing.assert_array_equal(np.where(active, getattr(host, name), 0), np.where(active, getattr(ref, name), 0),
+                                      err_msg=name)
+    np.testing.assert_array_equal(host.action_mask[active], ref.action_mask[active])
+    valid = ref.action_mask & active[..., None]
+    np.testing.assert_allclose(host.logits[valid], ref.logits[valid], rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(host.trajectory.mask, ref.trajectory.mask)
+    traj = ref.trajectory.mask
+    np.testing.assert_array_equal(host.trajectory.viewpoint[traj], ref.trajectory.viewpoint[traj])
+    np.testing.assert_allclose(host.trajectory.heading[traj], ref.trajectory.heading[traj], atol=1e-5)
+    for name in ("graph_overflow", "num_dropped", "stopped", "num_invalid_steps"):
+        np.testing.assert_array_equal(getattr(host, name), getattr(ref, name), err_msg=name)
+    if config.max_nodes is not None:
+        assert ref.graph_overflow.any()  # the small capacity case does overflow
+
+
+def test_flop_count_multiplies_scan_bodies():
+    """The jaxpr count scales with a scan's length; XLA's count of the loop-free case agrees."""
+    check = bench_run.check_flop_counting()
+    assert check["scan10"]["counted"] == pytest.approx(10 * check["scan1"]["counted"])
+    assert check["scan1"]["counted"] == pytest.approx(check["scan1"]["xla_flops"], rel=0.05)
+
+
+def test_quick_bench_runs_end_to_end(shared_data, tmp_path):
+    out = tmp_path / "bench"
+    assert bench_run.main(["--out", str(out), "--quick", "--data", str(shared_data)]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert set(bench_run.RESULT_KEYS) <= set(results)
+    assert (out / "scaling.png").stat().st_size > 0
+    for size, r in results["rollout"].items():
+        assert r["jit"]["episodes_per_s"] > 0 and r["host"]["episodes_per_s"] > 0, size
+        assert r["agreement"]["same_trajectory"] == 1.0, size  # real graphs: the same trajectories
+        assert r["flops"]["total"] > 0
+    assert results["train"]["step"]["flops"]["total"] > 0
+    assert results["breakdown"]["pieces"] and results["scaling"]["proxy"] and results["scaling"]["full_graph"]
+    assert results["targets"]
+    assert len(results["machine"]["load_start"]) == 3 and len(results["machine"]["load_end"]) == 3

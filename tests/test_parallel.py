@@ -1,0 +1,146 @@
+"""Data parallelism: mesh helpers, and one train step on 8 (host) devices equals the 1-device step."""
+import dataclasses
+import os
+import pathlib
+import subprocess
+import sys
+import tempfile
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from egp_jax import parallel, synth, train
+from experiments import configs
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+XLA_CACHE = os.environ.get("EGP_TEST_XLA_CACHE", os.path.join(tempfile.gettempdir(), "egp_jax_test_xla_cache"))
+train.enable_compilation_cache(XLA_CACHE)
+
+
+def test_resolve_num_devices():
+    n = jax.device_count()
+    assert parallel.resolve_num_devices(0) == n
+    assert parallel.resolve_num_devices(n) == n
+    with pytest.raises(ValueError, match="only"):
+        parallel.resolve_num_devices(n + 1)
+    with pytest.raises(ValueError, match=">= 0"):
+        parallel.resolve_num_devices(-1)
+
+
+def test_mesh_and_placements():
+    mesh = parallel.make_mesh(1)
+    assert mesh.axis_names == (parallel.DATA_AXIS,) and mesh.devices.size == 1
+    tree = {"a": jnp.arange(6.0).reshape(2, 3), "b": jnp.zeros((2,), jnp.int32)}
+    sharded = parallel.shard_batch(tree, mesh)
+    assert sharded["a"].sharding == parallel.batch_sharding(mesh)
+    replicated = parallel.replicate(tree, mesh)
+    assert replicated["b"].sharding.is_fully_replicated
+    np.testing.assert_array_equal(sharded["a"], tree["a"])
+
+
+def tiny(data_dir):
+    cfg = configs.get("tiny")
+    return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=str(data_dir)), batch_size=8)
+
+
+def one_step(cfg, dataset, mesh):
+    """(initial state, state after one step, metrics) of the tiny model on the first batch."""
+    state = train.fresh_train_state(cfg, dataset, mesh)
+    step = train.make_train_step(train.make_agent(cfg), cfg.rollout, cfg.optim, mesh)
+    batch = dataset.splits["train"].batch(np.arange(cfg.batch_size))
+    new, metrics = step(state, parallel.replicate(dataset.sim_params, mesh), parallel.shard_batch(batch, mesh))
+    return state, new, metrics
+
+
+# The 8-device side runs in a subprocess (the device count is fixed at start-up); the 1-device
+# side runs here, sharing its compile with the other tests of the session.
+DRIVER = textwrap.dedent("""
+    import sys
+    import jax, numpy as np, optax
+    from egp_jax import parallel, train
+    from tests.test_parallel import one_step, tiny
+
+    train.enable_compilation_cache(sys.argv[3])
+    assert jax.device_count() == 8, jax.devices()
+    cfg = tiny(sys.argv[1])
+    dataset = train.prepare_dataset(cfg, progress=False)
+    cfg = train.effective_config(cfg, dataset)
+    mesh = parallel.make_mesh(0)
+    state, new, metrics = one_step(cfg, dataset, mesh)
+    leaves = jax.tree.leaves(new.params)
+    try:
+        parallel.check_batch_size(12, mesh)
+        error = ""
+    except ValueError as err:
+        error = str(err)
+    mu = jax.tree.leaves(optax.tree.get(new.opt_state, "mu"))
+    np.savez(
+        sys.argv[2],
+        *[np.asarray(x) for x in jax.tree.leaves(state.params)], *[np.asarray(x) for x in leaves],
+        *[np.asarray(x) for x in mu],
+        loss=np.asarray(metrics.loss), grad_norm=np.asarray(metrics.grad_norm),
+        devices=np.array(sorted({len(x.sharding.device_set) for x in leaves})),
+        replicated=np.array(all(x.sharding.is_fully_replicated for x in leaves)), error=np.array(error),
+    )
+""")
+
+
+@pytest.fixture(scope="module")
+def steps(tmp_path_factory):
+    data_dir = tmp_path_factory.mktemp("data") / "synth_small"
+    synth.generate(data_dir, size="small", progress=False)
+    out = tmp_path_factory.mktemp("eight") / "eight.npz"
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu",
+               PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen([sys.executable, "-c", DRIVER, str(data_dir), str(out), XLA_CACHE], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    cfg = tiny(data_dir)
+    dataset = train.prepare_dataset(cfg, progress=False)
+    cfg = train.effective_config(cfg, dataset)
+    state, new, metrics = one_step(cfg, dataset, parallel.make_mesh(1))
+    _, stderr = proc.communicate(timeout=500)
+    assert proc.returncode == 0, stderr[-3000:]
+    eight = dict(np.load(out))
+    n = len(jax.tree.leaves(state.params))
+    one = {
+        "init": [np.asarray(x) for x in jax.tree.leaves(state.params)],
+        "params": [np.asarray(x) for x in jax.tree.leaves(new.params)],
+        "mu": [np.asarray(x) for x in jax.tree.leaves(optax.tree.get(new.opt_state, "mu"))],
+        "loss": float(metrics.loss), "grad_norm": float(metrics.grad_norm), "lr": cfg.optim.learning_rate,
+    }
+    eight["init"] = [eight[f"arr_{i}"] for i in range(n)]
+    eight["params"] = [eight[f"arr_{i}"] for i in range(n, 2 * n)]
+    eight["mu"] = [eight[f"arr_{i}"] for i in range(2 * n, 3 * n)]
+    return one, eight
+
+
+def test_eight_device_step_equals_one_device_step(steps):
+    """The loss and the (clipped) gradient, read from Adam's first moment, agree to float
+    rounding. Adam's first update is lr * g / (|g| + eps) per entry: where g is near zero, a
+    rounding difference moves that entry by up to 2 lr, so parameters are compared exactly only
+    where the gradient is clearly non-zero, and to 2 lr elsewhere."""
+    one, eight = steps
+    assert eight["devices"].tolist() == [8] and bool(eight["replicated"])
+    for a, b in zip(one["init"], eight["init"]):
+        np.testing.assert_array_equal(a, b)
+    assert float(eight["loss"]) == pytest.approx(one["loss"], rel=1e-5)
+    assert float(eight["grad_norm"]) == pytest.approx(one["grad_norm"], rel=1e-5)
+    scale = max(float(np.max(np.abs(m))) for m in one["mu"])
+    for a, b in zip(one["mu"], eight["mu"]):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * scale)
+    lr = one["lr"]
+    for p1, p8, m in zip(one["params"], eight["params"], one["mu"]):
+        clear = np.abs(m) > 1e-3 * scale
+        np.testing.assert_allclose(p8[clear], p1[clear], rtol=0, atol=1e-6)
+        assert float(np.max(np.abs(p8 - p1), initial=0.0)) <= 2 * lr + 1e-6
+    # The update moved the parameters, so the comparison above is not of two copies of init.
+    moved = max(float(np.max(np.abs(p - i))) for p, i in zip(one["params"], one["init"]))
+    assert moved > 1e-4
+
+
+def test_batch_that_does_not_split_is_refused(steps):
+    assert "batch_size=12 is not divisible by the 8" in str(steps[1]["error"])

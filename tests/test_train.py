@@ -1,0 +1,252 @@
+"""Training: the batch order, the optimiser, the jitted step learns, run folders, resume and kill."""
+import dataclasses
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import tempfile
+import textwrap
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from egp_jax import checkpoint, config as config_lib, parallel, scoring, train
+from egp_jax.config import OptimConfig
+from egp_jax.data import load_vocab
+from egp_jax.errors import DataError
+from egp_jax.episodes import load_r2r_entries, split_path
+from egp_jax.world import load_world
+from experiments import configs
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+# The rollout's compile dominates these tests; a persistent cache lets the subprocesses (and
+# later runs) load the programs this process compiled.
+XLA_CACHE = os.environ.get("EGP_TEST_XLA_CACHE", os.path.join(tempfile.gettempdir(), "egp_jax_test_xla_cache"))
+train.enable_compilation_cache(XLA_CACHE)
+STEPS = 8
+EVAL_EPISODES = 6  # the first two paths' instructions (three each), so the scorer can check them
+
+
+def tiny_config(data_dir: pathlib.Path, **changes) -> config_lib.Config:
+    cfg = configs.get("tiny")
+    cfg = dataclasses.replace(
+        cfg, data=dataclasses.replace(cfg.data, data_dir=str(data_dir), max_eval_episodes=EVAL_EPISODES),
+        num_iterations=STEPS, eval_every=4, log_every=2, checkpoint_every=2, max_checkpoints=2, eval_batch_size=8,
+    )
+    return dataclasses.replace(cfg, **changes)
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory) -> pathlib.Path:
+    """A synth_small folder that does not exist yet: the first test to load it generates it."""
+    return tmp_path_factory.mktemp("data") / "synth_small"
+
+
+@pytest.fixture(scope="module")
+def full_run(data_dir, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("runs") / "full"
+    out = train.train(tiny_config(data_dir), run_dir=run_dir, progress=False)
+    return run_dir, out
+
+
+# ---------------------------------------------------------------------------------------------
+# Pure parts
+
+
+@pytest.mark.parametrize("seed, num_episodes, batch_size", [(0, 10, 5), (3, 10, 4), (1, 7, 7), (2, 5, 8)])
+def test_batch_order_is_a_permutation_per_epoch(seed, num_episodes, batch_size):
+    steps = 3 * num_episodes  # a whole number of epochs
+    stream = np.concatenate([train.batch_indices(seed, s, num_episodes, batch_size) for s in range(steps)])
+    for epoch in stream.reshape(-1, num_episodes):
+        assert sorted(epoch) == list(range(num_episodes))
+    # A pure function of (seed, step): recomputed out of order, it is the same.
+    again = [train.batch_indices(seed, s, num_episodes, batch_size) for s in reversed(range(steps))][::-1]
+    np.testing.assert_array_equal(np.concatenate(again), stream)
+    other = np.concatenate([train.batch_indices(seed + 1, s, num_episodes, batch_size) for s in range(steps)])
+    assert not np.array_equal(other, stream)
+
+
+@pytest.mark.parametrize("clip", [0.0, 0.1, 1.0])
+def test_optimizer_is_clipped_adam(clip):
+    params = {"w": jnp.arange(6.0).reshape(2, 3), "b": jnp.ones(3)}
+    cfg = OptimConfig(learning_rate=3e-2, grad_clip_norm=clip)
+    adam = optax.adam(cfg.learning_rate)
+    reference = optax.chain(optax.clip_by_global_norm(clip), adam) if clip > 0 else adam
+    ours = train.make_optimizer(cfg)
+    s_ref, s_ours, p_ref, p_ours = reference.init(params), ours.init(params), params, params
+    for k in range(3):
+        grads = jax.tree.map(lambda p: (k + 1.0) * jnp.sin(p + k), params)
+        u_ref, s_ref = reference.update(grads, s_ref, p_ref)
+        u_ours, s_ours = ours.update(grads, s_ours, p_ours)
+        p_ref, p_ours = optax.apply_updates(p_ref, u_ref), optax.apply_updates(p_ours, u_ours)
+    chex.assert_trees_all_close(p_ours, p_ref, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name, size", [("synth", "default"), ("synth_small", "small"), ("synth_large", "large"),
+                                        ("R2R", None), ("synthetic", None)])
+def test_synth_size_of(name, size):
+    assert train.synth_size_of(pathlib.Path("x") / name) == size
+
+
+def test_missing_synth_data_is_generated(tmp_path):
+    cfg = tiny_config(tmp_path / "synth_small")
+    with pytest.raises(DataError, match="make data"):
+        train.prepare_dataset(cfg, generate_data=False, progress=False)
+    dataset = train.prepare_dataset(cfg, progress=False)
+    assert (tmp_path / "synth_small" / "manifest.json").is_file()
+    assert set(dataset.splits) == {"train", "val_seen", "val_unseen"} and len(dataset.splits["train"]) > 0
+    with pytest.raises(DataError, match="not found"):
+        train.prepare_dataset(tiny_config(tmp_path / "elsewhere"), progress=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# Learning
+
+
+def test_loss_falls_on_a_fixed_batch(data_dir):
+    cfg = tiny_config(data_dir)
+    dataset = train.prepare_dataset(cfg, progress=False)
+    cfg = train.effective_config(cfg, dataset)
+    mesh = parallel.make_mesh(1)  # as `train` does: the two share one compile
+    state = train.fresh_train_state(cfg, dataset, mesh)
+    step = train.make_train_step(train.make_agent(cfg), cfg.rollout, cfg.optim, mesh)
+    batch = parallel.shard_batch(dataset.splits["train"].batch(np.arange(cfg.batch_size)), mesh)
+    losses = []
+    for _ in range(14):
+        state, metrics = step(state, dataset.sim_params, batch)
+        losses.append(float(metrics.loss))
+    chex.assert_tree_all_finite((state.params, metrics))
+    assert int(state.step) == 14
+    assert np.mean(losses[-3:]) < 0.75 * np.mean(losses[:3]), losses
+    assert float(metrics.target_accuracy) > 0.5
+
+
+def test_run_folder(full_run):
+    run_dir, out = full_run
+    cfg = train.read_run_config(run_dir)
+    assert cfg.agent.vocab_size == len(load_vocab(cfg.data))
+    assert config_lib.to_json(config_lib.from_json((run_dir / train.CONFIG_FILE).read_text())) == config_lib.to_json(cfg)
+    assert out["step"] == STEPS and int(out["train_state"].step) == STEPS
+    events = [json.loads(line) for line in (run_dir / train.METRICS_FILE).read_text().splitlines()]
+    train_steps = [e["step"] for e in events if e["event"] == "train"]
+    eval_events = [e for e in events if e["event"] == "eval"]
+    assert train_steps == [2, 4, 6, 8]
+    assert [e["step"] for e in eval_events] == [4, 8]
+    for e in events:
+        if e["event"] == "train":
+            assert e["loss"] > 0 and e["episodes_per_s"] > 0 and e["num_invalid_steps"] == 0
+    for e in eval_events:
+        assert set(e["eval"]) == {"val_seen", "val_unseen"}
+        assert e["eval"]["val_unseen"]["num_episodes"] == EVAL_EPISODES
+    # Latest: bounded; best: the best val_unseen SPL seen.
+    assert sorted(int(p.name) for p in (run_dir / checkpoint.LATEST_DIR).iterdir() if p.name.isdigit()) == [6, 8]
+    best_spl = max(e["eval"]["val_unseen"]["spl"] for e in eval_events)
+    (best_step,) = [int(p.name) for p in (run_dir / checkpoint.BEST_DIR).iterdir() if p.name.isdigit()]
+    problem, info = checkpoint.verify(run_dir / checkpoint.BEST_DIR / str(best_step))
+    assert problem is None and info["score"] == pytest.approx(best_spl)
+    assert out["best"]["step"] == best_step
+    png = (run_dir / train.CURVES_FILE).read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
+
+
+def test_final_submission_scores_as_reported(full_run):
+    run_dir, out = full_run
+    cfg = train.read_run_config(run_dir)
+    files = out["files"]["val_unseen"]
+    submission = scoring.read_submission(files["submission"])
+    entries = load_r2r_entries(split_path(cfg.data.data_dir, "val_unseen"))
+    evaluated = [e for e in entries[:2]]
+    assert sum(len(e["instructions"]) for e in evaluated) == EVAL_EPISODES
+    world = load_world(pathlib.Path(cfg.data.data_dir) / "connectivity", {e["scan"] for e in evaluated})
+    summary, _ = scoring.score_submission(world, evaluated, submission)
+    reported = json.loads(pathlib.Path(files["metrics"]).read_text())
+    assert summary["num_episodes"] == reported["num_episodes"] == EVAL_EPISODES
+    for key in ("success_rate", "oracle_success_rate", "spl", "ndtw", "sdtw", "cls", "nav_error", "trajectory_length"):
+        assert summary[key] == pytest.approx(reported[key], abs=1e-4), key
+    assert out["final"]["val_unseen"] == reported
+
+
+def _leaves_equal(a, b):
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+            x, y = jax.random.key_data(x), jax.random.key_data(y)
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def _events(run_dir):
+    return [json.loads(line) for line in (run_dir / train.METRICS_FILE).read_text().splitlines()]
+
+
+def _comparable(events):
+    """The logged numbers that must not depend on interruptions (not times or throughput)."""
+    keep = ("loss", "grad_norm", "target_accuracy", "eval")
+    return [(e["event"], e["step"], {k: e[k] for k in keep if k in e}) for e in events if e["event"] != "compile"]
+
+
+def test_resume_reaches_the_uninterrupted_parameters(full_run, data_dir, tmp_path):
+    run_dir, out = full_run
+    half = tmp_path / "half"
+    train.train(tiny_config(data_dir, num_iterations=STEPS // 2), run_dir=half, progress=False)
+    resumed = train.train(tiny_config(data_dir), run_dir=half, resume=True, progress=False)
+    assert resumed["steps_run"] == STEPS // 2
+    _leaves_equal(resumed["train_state"], out["train_state"])
+    assert _comparable(_events(half)) == _comparable(_events(run_dir))  # the same seed, the same metrics
+
+
+def test_killed_run_resumes_past_a_partial_checkpoint(full_run, data_dir, tmp_path):
+    """A process killed (SIGKILL) in the middle of saving step 6 leaves that step without its
+    integrity record; --resume warns about it, continues from step 4 and ends where an
+    uninterrupted run ends."""
+    run_dir, out = full_run
+    killed = tmp_path / "killed"
+    cfg_path = tmp_path / "config.json"
+    cfg_path.write_text(config_lib.to_json(tiny_config(data_dir)))
+    driver = textwrap.dedent("""
+        import os, signal, sys
+        from egp_jax import checkpoint, config, train
+        train.enable_compilation_cache(sys.argv[3])
+        write = checkpoint.write_integrity
+        def write_or_die(step_dir, info):
+            if step_dir.parent.name == checkpoint.LATEST_DIR and step_dir.name == "6":
+                os.kill(os.getpid(), signal.SIGKILL)
+            write(step_dir, info)
+        checkpoint.write_integrity = write_or_die
+        cfg = config.from_json(open(sys.argv[1]).read())
+        train.train(cfg, run_dir=sys.argv[2], progress=False)
+    """)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.run([sys.executable, "-c", driver, str(cfg_path), str(killed), XLA_CACHE], env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == -9, proc.stderr[-3000:]
+    assert (killed / checkpoint.LATEST_DIR / "6").is_dir()
+    assert checkpoint.verify(killed / checkpoint.LATEST_DIR / "6")[0] is not None
+    with pytest.warns(checkpoint.CheckpointWarning, match=r"checkpoints/6"):
+        resumed = train.train(tiny_config(data_dir), run_dir=killed, resume=True, progress=False)
+    assert resumed["steps_run"] == STEPS - 4
+    _leaves_equal(resumed["train_state"], out["train_state"])
+    assert _comparable(_events(killed)) == _comparable(_events(run_dir))
+
+
+def test_existing_run_needs_resume(full_run, data_dir):
+    run_dir, _ = full_run
+    with pytest.raises(ValueError, match="--resume"):
+        train.train(tiny_config(data_dir), run_dir=run_dir, progress=False)
+
+
+def test_resume_refuses_a_different_model(full_run, data_dir):
+    run_dir, _ = full_run
+    cfg = tiny_config(data_dir, optim=OptimConfig(learning_rate=1e-2))
+    with pytest.raises(ValueError, match="optim.learning_rate"):
+        train.train(cfg, run_dir=run_dir, resume=True, progress=False)
+
+
+def test_more_devices_than_visible_is_an_error(data_dir, tmp_path):
+    cfg = tiny_config(data_dir, devices=jax.device_count() + 1)
+    with pytest.raises(ValueError, match="visible"):
+        train.train(cfg, run_dir=tmp_path / "r", progress=False)

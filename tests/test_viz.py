@@ -1,0 +1,104 @@
+"""Pictures: per-decision graph snapshots (hand-made and against a real rollout), PNG files."""
+import json
+import os
+import pathlib
+import tempfile
+
+import jax
+import numpy as np
+import pytest
+
+from egp_jax import synth, train, viz
+from tests.test_evaluate import make_run
+
+train.enable_compilation_cache(
+    os.environ.get("EGP_TEST_XLA_CACHE", os.path.join(tempfile.gettempdir(), "egp_jax_test_xla_cache"))
+)
+PNG = b"\x89PNG\r\n\x1a\n"
+EPISODES = 3  # one batch shape for the rollout test and visualize_run: one compile
+
+
+def test_snapshots_of_a_hand_made_episode():
+    # Slots: 0 start; 1, 2 seen at decision 0; 3 seen at decision 1 (from 1); 4 seen at 2 (from 3);
+    # slot 5 is padding. The agent jumps to 1, then to 3 (two hops: 1 -> 3 is direct, say), then STOPs.
+    step_added = np.array([0, 0, 0, 1, 2, 0])
+    node_mask = np.array([1, 1, 1, 1, 1, 0], bool)
+    edge_src = np.array([0, 0, 1, 1, 3, 3, 0])
+    edge_dst = np.array([1, 2, 0, 3, 1, 4, 0])
+    edge_mask = np.array([1, 1, 1, 1, 1, 1, 0], bool)
+    action = np.array([1, 3, 3, 3])
+    stop = np.array([0, 0, 1, 0], bool)
+    active = np.array([1, 1, 1, 0], bool)
+    target = np.array([1, 3, 3, 0])
+    route_hops = np.array([1, 2, 0, 0])
+    action_mask = np.zeros((4, 6), bool)
+    action_mask[0, [0, 1, 2]] = True
+    action_mask[1, [1, 2, 3]] = True
+    action_mask[2, [2, 3, 4]] = True
+    logits = np.where(action_mask, np.log(np.array([1.0, 1.0, 2.0, 1.0, 1.0, 1.0]))[None, :], -1e9)
+    snaps = viz.graph_snapshots(step_added, node_mask, edge_src, edge_dst, edge_mask, action, stop, active, target,
+                                route_hops, logits, action_mask)
+    assert [s.decision for s in snaps] == [0, 1, 2]
+    assert [s.current for s in snaps] == [0, 1, 3]
+    assert [np.flatnonzero(s.visited).tolist() for s in snaps] == [[0], [0, 1], [0, 1, 3]]
+    assert [np.flatnonzero(s.node_mask).tolist() for s in snaps] == [[0, 1, 2], [0, 1, 2, 3], [0, 1, 2, 3, 4]]
+    # Edges leave visited nodes and end at present ones.
+    assert [np.flatnonzero(s.edge_mask).tolist() for s in snaps] == [[0, 1], [0, 1, 2, 3], [0, 1, 2, 3, 4, 5]]
+    assert [(s.path_start, s.path_end) for s in snaps] == [(1, 2), (2, 4), (4, 4)]
+    assert [s.stop for s in snaps] == [False, False, True]
+    np.testing.assert_allclose(snaps[0].probabilities, [0.25, 0.25, 0.5, 0, 0, 0])
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    data_dir = tmp_path_factory.mktemp("data") / "synth_small"
+    synth.generate(data_dir, size="small", progress=False)
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    make_run(data_dir, out)
+    return out
+
+
+def test_snapshots_match_the_rollout(run_dir):
+    """At each decision the valid actions are the frontier plus the current node, and the last
+    snapshot's nodes and visited set are the final graph's."""
+    run = train.load_run(run_dir, ["val_unseen"], checkpoint="latest", devices=1)
+    batch = run.dataset.splits["val_unseen"].batch(np.arange(EPISODES))
+    carry, rec = jax.device_get(viz.rollout_graphs(run.agent, run.config.rollout, run.train_state.params,
+                                                   run.dataset.sim_params, batch, jax.random.key(0)))
+    g = carry.graph
+    for b in range(EPISODES):
+        snaps = viz.graph_snapshots(g.step_added[b], g.node_mask[b], g.edge_src[b], g.edge_dst[b], g.edge_mask[b],
+                                    rec.action[b], rec.stop[b], rec.active[b], rec.target[b], rec.route_hops[b],
+                                    rec.logits[b], rec.action_mask[b])
+        assert len(snaps) == int(rec.active[b].sum()) >= 1
+        for s in snaps:
+            frontier = s.node_mask & ~s.visited
+            expected = frontier.copy()
+            expected[s.current] = True
+            np.testing.assert_array_equal(rec.action_mask[b, s.decision], expected)
+            assert s.probabilities[rec.action_mask[b, s.decision]].sum() == pytest.approx(1.0, abs=1e-5)
+        last = snaps[-1]
+        # A node is visited when a decision starts there, so the last jump's end stays frontier.
+        np.testing.assert_array_equal(g.visited[b], last.visited)
+        np.testing.assert_array_equal(g.node_mask[b], last.node_mask)
+        assert last.path_end == int(carry.trajectory.mask[b].sum())
+
+
+def test_visualize_run_writes_one_png_per_episode(run_dir, tmp_path):
+    paths = viz.visualize_run(run_dir, split="val_unseen", num_episodes=EPISODES, out_dir=tmp_path, checkpoint="latest")
+    assert len(paths) == EPISODES and len(set(paths)) == EPISODES
+    for p in paths:
+        data = pathlib.Path(p).read_bytes()
+        assert data[:8] == PNG and len(data) > 20_000
+        assert pathlib.Path(p).name.startswith("val_unseen_")
+
+
+def test_learning_curves_png(tmp_path):
+    events = [{"event": "train", "step": s, "loss": 2.0 / s} for s in (1, 2, 3, 4)]
+    events += [{"event": "eval", "step": s, "eval": {"val_unseen": {"success_rate": 0.1 * s, "spl": 0.05 * s}}}
+               for s in (2, 4)]
+    path = tmp_path / "metrics.jsonl"
+    path.write_text("".join(json.dumps(e) + "\n" for e in events) + '{"event": "tra')  # a line cut by a kill
+    out = viz.plot_learning_curves(path, tmp_path / "curves.png")
+    data = out.read_bytes()
+    assert data[:8] == PNG and len(data) > 10_000
