@@ -26,7 +26,7 @@ data: setup
 	$(PY) -m egp_jax data synth --out $(DATA)
 
 train: setup
-	$(PY) -m egp_jax train --config $(CONFIG) --data $(DATA) --run $(RUN)
+	$(PY) -m egp_jax train --config $(CONFIG) --data $(DATA) --run $(RUN) $(if $(RESUME),--resume,)
 
 eval: setup
 	$(PY) -m egp_jax eval --run $(RUN) --split $(SPLIT)
