@@ -38,7 +38,8 @@ def jittered_world():
         noise = rng.normal(scale=0.3, size=g.positions.shape) * np.array([1.0, 1.0, 0.1])
         return dataclasses.replace(g, positions=g.positions + noise)
 
-    world = World.from_graphs([jitter(grid_world.grid_graph("gridA", 3, 4)), jitter(grid_world.grid_graph("gridB", 4, 4))])
+    scans = [grid_world.grid_graph("gridA", 3, 4), grid_world.grid_graph("gridB", 4, 4)]
+    world = World.from_graphs([jitter(g) for g in scans])
     vocab = Vocabulary.build(grid_world.WORDS, min_count=1)
     episodes = build_episodes(grid_world.episodes_entries(world, BATCH), world, vocab, max_tokens=12, max_path_len=6)
     return world, world.sim_params(grid_world.random_features(world, 8)), vocab, episodes
@@ -53,14 +54,22 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("config", list(CASES.values()), ids=list(CASES))
-def test_host_loop_matches_jitted_rollout(jittered_world, config):
-    world, sim_params, vocab, episodes = jittered_world
+@pytest.fixture(scope="module")
+def agent_params(jittered_world):
+    """One agent and parameter tree for every case (no parameter depends on the capacities)."""
+    _, sim_params, vocab, episodes = jittered_world
     agent = Agent(dataclasses.replace(TINY_AGENT, vocab_size=len(vocab)))
+    episode = jax.tree.map(lambda x: x[0], episodes.batch([0]))
+    return agent, rollout_lib.init_params(agent, CASES["ndtw_all_updates"], sim_params, episode, jax.random.key(0))
+
+
+@pytest.mark.parametrize("config", list(CASES.values()), ids=list(CASES))
+def test_host_loop_matches_jitted_rollout(jittered_world, agent_params, config):
+    _, sim_params, _, episodes = jittered_world
+    agent, params = agent_params
     batch = episodes.batch(np.arange(BATCH))
-    params = rollout_lib.init_params(agent, config, sim_params, jax.tree.map(lambda x: x[0], batch), jax.random.key(0))
-    ref = jax.device_get(jax.jit(
-        lambda p, b: rollout_lib.rollout(agent, p, config, sim_params, b, jax.random.key(1), Mode.ARGMAX))(params, batch))
+    jitted = jax.jit(lambda p, b: rollout_lib.rollout(agent, p, config, sim_params, b, jax.random.key(1), Mode.ARGMAX))
+    ref = jax.device_get(jitted(params, batch))
     host = HostLoopRollout(agent, config, sim_params)(params, batch)
 
     active = ref.active

@@ -43,19 +43,18 @@ from typing import Any, Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from egp_jax import graph as graph_lib
 from egp_jax import rollout as rollout_lib
 from egp_jax import simulator, supervision
 from egp_jax import train as train_lib
-from egp_jax.agent import Agent, AgentConfig, DecoderState
+from egp_jax.agent import Agent
 from egp_jax.config import Config
 from egp_jax.data import Dataset, load_dataset
 from egp_jax.graph import NUM_EDGE_TYPES, PlannerGraph
 from egp_jax.masking import masked_log_softmax
-from egp_jax.planner import EGPPlanner, PlannerConfig
-from egp_jax.rollout import Mode, RolloutConfig
+from egp_jax.planner import EGPPlanner
+from egp_jax.rollout import Mode
 from experiments import configs
 from experiments.bench.host_loop import HostLoopRollout
 
@@ -88,6 +87,8 @@ class BenchSettings:
       matmul_size: side of the square matmul of the roofline reference.
       min_reps / max_reps: repetitions per measurement.
       budget_s: seconds after which a measurement stops repeating (past min_reps).
+      measure_forward: also time the train step's forward half alone (one more compile).
+      breakdown_pieces: the breakdown's pieces to time (None: all; each piece is a compile).
     """
 
     config: Config
@@ -104,6 +105,8 @@ class BenchSettings:
     min_reps: int = 3
     max_reps: int = 7
     budget_s: float = 12.0
+    measure_forward: bool = True
+    breakdown_pieces: tuple[str, ...] | None = None
 
 
 def full_settings() -> BenchSettings:
@@ -117,7 +120,8 @@ def quick_settings() -> BenchSettings:
     return BenchSettings(
         config=cfg, feature_size=16, rollout_batches=(2,), train_batch=2, iteration_batch=2,
         breakdown_batch=2, breakdown_decisions=2, scaling_sizes=(16,), scaling_batch=2, matmul_size=128,
-        min_reps=1, max_reps=1, budget_s=0.0,
+        min_reps=1, max_reps=1, budget_s=0.0, measure_forward=False,
+        breakdown_pieces=("observe", "decoder step", "planner"),
     )
 
 
@@ -320,8 +324,10 @@ def check_flop_counting() -> dict[str, Any]:
     out = {}
     for length in (1, 10):
         compiled = jax.jit(chain(length)).lower(x).compile()
-        out[f"scan{length}"] = {"xla_flops": xla_cost(compiled)["flops"], "counted": count_flops(chain(length), x)["total"]}
-    out["xla_counts_loop_body_once"] = bool(math.isclose(out["scan10"]["xla_flops"], out["scan1"]["xla_flops"], rel_tol=0.01))
+        out[f"scan{length}"] = {"xla_flops": xla_cost(compiled)["flops"],
+                                "counted": count_flops(chain(length), x)["total"]}
+    once = math.isclose(out["scan10"]["xla_flops"], out["scan1"]["xla_flops"], rel_tol=0.01)
+    out["xla_counts_loop_body_once"] = bool(once)
     return out
 
 
@@ -403,6 +409,29 @@ def _agreement(ref, host) -> dict[str, float]:
             "max_logit_diff": float(diff.max()) if diff.size else 0.0}
 
 
+def work_statistics(out, config) -> dict[str, float]:
+    """How much of what the scanned rollout computes the episodes needed.
+
+    Under vmap every episode runs `max_decisions` decisions and `num_route_updates` decoder
+    updates per decision. A batch needs a decision while any episode is active, and a round of
+    route updates while any episode's jump has that many intermediate hops.
+    """
+    active = np.asarray(out.active)
+    hops = np.where(active, np.asarray(out.route_hops), 0)
+    intermediate = np.minimum(np.maximum(hops - 1, 0), config.num_route_updates)
+    return {
+        "mean_decisions": float(active.sum(1).mean()),
+        "mean_route_hops": float(hops[active].mean()) if active.any() else 0.0,
+        "max_route_hops": int(hops.max()),
+        "max_nodes": int(np.asarray(out.num_nodes)[active].max()) if active.any() else 0,
+        "decisions_computed": int(config.max_decisions),
+        "decisions_needed_by_batch": int(active.any(0).sum()),
+        "route_updates_computed": int(config.max_decisions * config.num_route_updates),
+        "route_updates_needed_by_batch": int(intermediate.max(0).sum()),
+        "route_updates_needed_per_episode": float(intermediate.sum(1).mean()),
+    }
+
+
 def measure_rollout(bench: Bench) -> dict[str, Any]:
     """Jitted evaluation rollout against the host loop, per batch size."""
     cfg, agent, sp = bench.cfg, bench.agent, bench.dataset.sim_params
@@ -435,16 +464,14 @@ def measure_rollout(bench: Bench) -> dict[str, Any]:
             "flops": flops, "xla_cost": xla_cost(compiled),
             "flops_per_s": flops["total"] / t["jit"]["median_s"],
             "agreement": _agreement(ref, first),
-            "mean_decisions": float(active.sum(1).mean()),
-            "mean_route_hops": float(np.asarray(ref.route_hops)[active].mean()) if active.any() else 0.0,
-            "max_route_hops": int(np.asarray(ref.route_hops).max()),
-            "max_nodes": int(np.asarray(ref.num_nodes).max()),
+            "work": work_statistics(ref, cfg.rollout),
         }
     return out
 
 
 def measure_train(bench: Bench) -> dict[str, Any]:
-    """The jitted train step (egp_jax.train) at `train_batch`, and full iterations at `iteration_batch`."""
+    """The jitted train step (`egp_jax.train`) at `train_batch`, its forward half alone, and full
+    training iterations at `iteration_batch`."""
     cfg, agent, sp, s = bench.cfg, bench.agent, bench.dataset.sim_params, bench.settings
     optimizer = train_lib.make_optimizer(cfg.optim)
     step_fn = train_lib.make_train_step(agent, cfg.rollout, cfg.optim)
@@ -453,51 +480,48 @@ def measure_train(bench: Bench) -> dict[str, Any]:
         return train_lib.TrainState(step=jnp.zeros((), jnp.int32), params=bench.params,
                                     opt_state=optimizer.init(bench.params), key=jax.random.key(2))
 
+    def chained(compiled, next_batch):  # one step after another, as the training loop runs them
+        holder = {"state": fresh_state(), "step": 0}
+
+        def call():
+            holder["state"], metrics = compiled(holder["state"], sp, next_batch(holder["step"]))
+            holder["step"] += 1
+            return metrics
+        return call
+
     out: dict[str, Any] = {}
     batch = bench.batch(s.train_batch)
-    state = fresh_state()
-    compiled, compile_time = compile_timed(step_fn, state, sp, batch)
-    holder = {"state": state}
-
-    def one_step():
-        holder["state"], metrics = compiled(holder["state"], sp, batch)
-        return metrics
-
-    t = repeat({"step": one_step}, s)["step"]
-    flops = count_flops(step_fn, state, sp, batch)
+    compiled, compile_time = compile_timed(step_fn, fresh_state(), sp, batch)
+    t = repeat({"step": chained(compiled, lambda _: batch)}, s)["step"]
+    flops = count_flops(step_fn, fresh_state(), sp, batch)
     out["step"] = {"batch": s.train_batch, **t, "compile": compile_time, "memory": memory_bytes(compiled),
                    "flops": flops, "xla_cost": xla_cost(compiled), "flops_per_s": flops["total"] / t["median_s"]}
 
-    # The forward half alone (student-forced rollout + loss, no gradient): step - forward is the
-    # backward pass and the update.
-    def forward(params, sim_params, batch, key):
-        out = rollout_lib.rollout(agent, params, cfg.rollout, sim_params, batch, key, Mode.SAMPLE)
-        return rollout_lib.imitation_loss(out)
+    if s.measure_forward:
+        # The student-forced rollout and the loss without the gradient: the step minus this is
+        # the backward pass and the update.
+        def forward(params, sim_params, batch, key):
+            rolled = rollout_lib.rollout(agent, params, cfg.rollout, sim_params, batch, key, Mode.SAMPLE)
+            return rollout_lib.imitation_loss(rolled)
 
-    fwd_key = jax.random.key(4)
-    fwd, fwd_compile = compile_timed(forward, bench.params, sp, batch, fwd_key)
-    t = repeat({"forward": lambda: fwd(bench.params, sp, batch, fwd_key)}, s)["forward"]
-    out["forward"] = {"batch": s.train_batch, **t, "compile": fwd_compile,
-                      "flops": count_flops(forward, bench.params, sp, batch, fwd_key)}
+        key = jax.random.key(4)
+        fwd, fwd_compile = compile_timed(forward, bench.params, sp, batch, key)
+        t = repeat({"forward": lambda: fwd(bench.params, sp, batch, key)}, s)["forward"]
+        out["forward"] = {"batch": s.train_batch, **t, "compile": fwd_compile,
+                          "flops": count_flops(forward, bench.params, sp, batch, key)}
 
     # A full iteration as the training loop runs it: choose the episodes, assemble and transfer
-    # the batch, run the step; blocking on the metrics (the loop fetches them at log time).
+    # the batch, run the step (the loop fetches the metrics only at log time).
     episodes = bench.episodes
-    it_batch = episodes.batch(train_lib.batch_indices(cfg.seed, 0, len(episodes), s.iteration_batch))
-    it_state = fresh_state()
+
+    def iteration_batch(step):
+        return episodes.batch(train_lib.batch_indices(cfg.seed, step, len(episodes), s.iteration_batch))
+
     if s.iteration_batch == s.train_batch:
         it_compiled, it_compile = compiled, compile_time  # the same program
     else:
-        it_compiled, it_compile = compile_timed(step_fn, it_state, sp, it_batch)
-    holder = {"state": it_state, "step": 0}
-
-    def iteration():
-        idx = train_lib.batch_indices(cfg.seed, holder["step"], len(episodes), s.iteration_batch)
-        holder["state"], metrics = it_compiled(holder["state"], sp, episodes.batch(idx))
-        holder["step"] += 1
-        return metrics
-
-    t = repeat({"iteration": iteration}, s)["iteration"]
+        it_compiled, it_compile = compile_timed(step_fn, fresh_state(), sp, iteration_batch(0))
+    t = repeat({"iteration": chained(it_compiled, iteration_batch)}, s)["iteration"]
     out["iteration"] = {"batch": s.iteration_batch, **t, "compile": it_compile}
     return out
 
@@ -530,111 +554,112 @@ def _mid_episode(bench: Bench, batch):
 
 def measure_breakdown(bench: Bench) -> dict[str, Any]:
     """Times each piece of `rollout.decision_step` (and the gradients of the network pieces)
-    alone, jitted and vmapped over `breakdown_batch` mid-episode states."""
+    alone, jitted and vmapped over `breakdown_batch` mid-episode states, with its compile time.
+
+    The pieces run at the rollout's capacity (N node slots), so their cost does not depend on
+    how many slots the mid-episode graphs fill.
+    """
     s, cfg, agent, sp, params = bench.settings, bench.cfg.rollout, bench.agent, bench.dataset.sim_params, bench.params
     batch = bench.batch(s.breakdown_batch, seed=1)
     carry = jax.block_until_ready(_mid_episode(bench, batch))
-    text, _, _ = jax.jit(jax.vmap(lambda e: agent.apply({"params": params}, e.tokens, e.token_mask,
-                                                         method=Agent.encode)))(batch)
-    obs = jax.jit(jax.vmap(lambda st: simulator.observe(sp, st)))(carry.sim_state)
-    ctx_of = lambda p, e, t: rollout_lib._Context(agent, p, cfg, sp, e, t, Mode.ARGMAX)  # noqa: E731
     step = jnp.int32(s.breakdown_decisions)
 
-    def v(fn):
-        return lambda *args: jax.vmap(fn)(*args)
+    def context(p, e, text):
+        return rollout_lib._Context(agent, p, cfg, sp, e, text, Mode.ARGMAX)
 
-    def vp(fn):  # parameters first, shared by the batch
+    def batched(fn):  # vmapped over the episodes; parameters (first argument) shared
         return lambda p, *args: jax.vmap(lambda *a: fn(p, *a))(*args)
 
-    def decode(p, dec, t, e, o):
-        return rollout_lib._decode(ctx_of(p, e, t), dec, o)
+    def encode(p, e):
+        return agent.apply({"params": p}, e.tokens, e.token_mask, method=Agent.encode)
 
-    def embed(p, dec, t, e, o):
-        _, out = rollout_lib._decode(ctx_of(p, e, t), dec, o)
-        return rollout_lib._node_embeddings(ctx_of(p, e, t), o, out)
+    def observe(_, sim_state):
+        return simulator.observe(sp, sim_state)
 
-    dec_out = jax.jit(vp(decode))(params, carry.decoder, text, batch, obs)[1]
-    loc, cand = jax.jit(vp(lambda p, t, e, o, out: rollout_lib._node_embeddings(ctx_of(p, e, t), o, out)))(
-        params, text, batch, obs, dec_out)
+    def decode(p, decoder, text, e, obs):
+        return rollout_lib._decode(context(p, e, text), decoder, obs)
 
-    def graph_update(g, st, o, out, loc, cand):
-        here, _ = graph_lib.find_slot(g, st.viewpoint)
+    def decode_embed(p, decoder, text, e, obs):
+        _, out = decode(p, decoder, text, e, obs)
+        return rollout_lib._node_embeddings(context(p, e, text), obs, out)
+
+    def graph_update(_, g, sim_state, obs, out, loc, cand):
+        here, _ = graph_lib.find_slot(g, sim_state.viewpoint)
         g = graph_lib.visit(g, here, loc)
-        return graph_lib.expand(g, o.candidates, o.candidate_mask, cand, o.candidate_angles,
-                                o.candidate_distance, out.local_logits, cfg.top_k, step)
-
-    graph = jax.jit(v(graph_update))(carry.graph, carry.sim_state, obs, dec_out, loc, cand)
-    context = jnp.concatenate([dec_out.h, dec_out.text_context], axis=-1)
+        return graph_lib.expand(g, obs.candidates, obs.candidate_mask, cand, obs.candidate_angles,
+                                obs.candidate_distance, out.local_logits, cfg.top_k, step)
 
     def plan(p, g, r):
         return agent.apply({"params": p}, g, r, method=Agent.plan).logits
 
-    logits = jax.jit(vp(plan))(params, graph, context)
-    action_mask = graph.valid_action_mask
-
-    def routes(g):
+    def routes(_, g):
         return jax.vmap(lambda t: graph_lib.route(g, g.current, t, cfg.route_hops))(jnp.arange(g.max_nodes))
 
-    def target(g, st, e, dtw, am):
-        rts, rmask = routes(g)
+    def target(_, g, sim_state, e, dtw_row, hops, hop_mask):
         inputs = supervision.TargetInputs(
-            action_mask=am, current=g.current, node_viewpoint=g.viewpoint, route_distance=g.route_distance[g.current],
-            route_viewpoints=g.viewpoint[rts], route_mask=rmask, distances=sp.distances[st.scan], path=e.path,
-            path_mask=e.path_mask, goal=e.goal, dtw_row=dtw)
+            action_mask=g.valid_action_mask, current=g.current, node_viewpoint=g.viewpoint,
+            route_distance=g.route_distance[g.current], route_viewpoints=g.viewpoint[hops], route_mask=hop_mask,
+            distances=sp.distances[sim_state.scan], path=e.path, path_mask=e.path_mask, goal=e.goal, dtw_row=dtw_row)
         return supervision.target(cfg.supervision, inputs)
 
-    def target_only(g, st, e, dtw, am, rts, rmask):
-        inputs = supervision.TargetInputs(
-            action_mask=am, current=g.current, node_viewpoint=g.viewpoint, route_distance=g.route_distance[g.current],
-            route_viewpoints=g.viewpoint[rts], route_mask=rmask, distances=sp.distances[st.scan], path=e.path,
-            path_mask=e.path_mask, goal=e.goal, dtw_row=dtw)
-        return supervision.target(cfg.supervision, inputs)
+    def walk(p, c, text, e, hops, hop_mask):
+        return rollout_lib.walk_route(context(p, e, text), c, hops, hop_mask)
 
-    rts, rmask = jax.jit(v(routes))(graph)
-    action = jnp.argmax(logits, axis=-1).astype(jnp.int32)
+    def walk_moves_only(p, c, text, e, hops, hop_mask):
+        moves_only = dataclasses.replace(cfg, update_along_route=False)
+        ctx = rollout_lib._Context(agent, p, moves_only, sp, e, text, Mode.ARGMAX)
+        return rollout_lib.walk_route(ctx, c, hops, hop_mask)
 
-    def walk(p, c, t, e, hops, mask):
-        return rollout_lib.walk_route(ctx_of(p, e, t), c, hops, mask)
+    def decision(p, c, text, e):
+        return rollout_lib.decision_step(context(p, e, text), c, step)
 
-    def walk_no_updates(p, c, t, e, hops, mask):
-        ctx = rollout_lib._Context(agent, p, dataclasses.replace(cfg, update_along_route=False), sp, e, t, Mode.ARGMAX)
-        return rollout_lib.walk_route(ctx, c, hops, mask)
-
-    moved = carry._replace(graph=graph)
-    take = lambda x: jnp.take_along_axis(x, action[:, None, None], axis=1)[:, 0]  # noqa: E731
-    hops, hop_mask = take(rts), take(rmask) & (action != graph.current)[:, None]
-
-    def decision(p, c, t, e):
-        return rollout_lib.decision_step(ctx_of(p, e, t), c, step)
-
-    def grad_decode(p, dec, t, e, o):
-        return jax.grad(lambda q: jnp.sum(jax.vmap(lambda d, tt, ee, oo: decode(q, d, tt, ee, oo)[0].h)(dec, t, e, o)))(p)
+    def grad_decode(p, decoder, text, e, obs):
+        h = lambda q: jnp.sum(batched(decode)(q, decoder, text, e, obs)[0].h)  # noqa: E731
+        return jax.grad(h)(p)
 
     def grad_plan(p, g, r):
-        return jax.grad(lambda q: jnp.sum(jax.vmap(lambda gg, rr: plan(q, gg, rr))(g, r)
-                                          * jax.nn.one_hot(0, g.max_nodes)[None, :]))(p)
+        first = jax.nn.one_hot(0, g.max_nodes)[None, :]
+        return jax.grad(lambda q: jnp.sum(batched(plan)(q, g, r) * first))(p)
+
+    # The inputs of each piece, produced by the pieces before it.
+    text, _, _ = jax.jit(batched(encode))(params, batch)
+    obs = jax.jit(batched(observe))(params, carry.sim_state)
+    _, dec_out = jax.jit(batched(decode))(params, carry.decoder, text, batch, obs)
+    loc, cand = jax.jit(batched(decode_embed))(params, carry.decoder, text, batch, obs)
+    graph = jax.jit(batched(graph_update))(params, carry.graph, carry.sim_state, obs, dec_out, loc, cand)
+    plan_context = jnp.concatenate([dec_out.h, dec_out.text_context], axis=-1)
+    logits = jax.jit(batched(plan))(params, graph, plan_context)
+    all_hops, all_masks = jax.jit(batched(routes))(params, graph)
+    action = jnp.argmax(logits, axis=-1).astype(jnp.int32)
+    take = lambda x: jnp.take_along_axis(x, action[:, None, None], axis=1)[:, 0]  # noqa: E731
+    hops, hop_mask = take(all_hops), take(all_masks) & (action != graph.current)[:, None]
+    moved = carry._replace(graph=graph)
 
     pieces = {
-        "observe": (v(lambda st: simulator.observe(sp, st)), (carry.sim_state,)),
-        "decode (decoder step)": (vp(decode), (params, carry.decoder, text, batch, obs)),
-        "decode + embed_nodes": (vp(embed), (params, carry.decoder, text, batch, obs)),
-        "graph visit + expand": (v(graph_update), (carry.graph, carry.sim_state, obs, dec_out, loc, cand)),
-        "planner": (vp(plan), (params, graph, context)),
-        "routes (all slots)": (v(routes), (graph,)),
-        "supervision target (given routes)": (v(target_only), (graph, carry.sim_state, batch, carry.dtw_row,
-                                                               action_mask, rts, rmask)),
-        "routes + supervision target": (v(target), (graph, carry.sim_state, batch, carry.dtw_row, action_mask)),
-        "walk_route, no decoder updates": (vp(walk_no_updates), (params, moved, text, batch, hops, hop_mask)),
-        "walk_route, with decoder updates": (vp(walk), (params, moved, text, batch, hops, hop_mask)),
-        "decision_step (whole)": (vp(decision), (params, carry, text, batch)),
-        "grad: decode (decoder step)": (grad_decode, (params, carry.decoder, text, batch, obs)),
-        "grad: planner": (grad_plan, (params, graph, context)),
+        "encode (once per episode)": (batched(encode), (params, batch)),
+        "observe": (batched(observe), (params, carry.sim_state)),
+        "decoder step": (batched(decode), (params, carry.decoder, text, batch, obs)),
+        "decoder step + node embeddings": (batched(decode_embed), (params, carry.decoder, text, batch, obs)),
+        "graph visit + expand": (batched(graph_update),
+                                 (params, carry.graph, carry.sim_state, obs, dec_out, loc, cand)),
+        "planner": (batched(plan), (params, graph, plan_context)),
+        "routes to every slot": (batched(routes), (params, graph)),
+        "supervision target (given routes)": (batched(target), (params, graph, carry.sim_state, batch, carry.dtw_row,
+                                                               all_hops, all_masks)),
+        "walk_route, moves only": (batched(walk_moves_only), (params, moved, text, batch, hops, hop_mask)),
+        "walk_route, moves + decoder updates": (batched(walk), (params, moved, text, batch, hops, hop_mask)),
+        "decision_step (all of the above)": (batched(decision), (params, carry, text, batch)),
+        "gradient of the decoder step": (grad_decode, (params, carry.decoder, text, batch, obs)),
+        "gradient of the planner": (grad_plan, (params, graph, plan_context)),
     }
-    out = {"batch": s.breakdown_batch, "num_route_updates": cfg.num_route_updates,
+    out = {"batch": s.breakdown_batch, "capacity": cfg.capacity, "num_route_updates": cfg.num_route_updates,
            "mean_nodes": float(jnp.mean(graph.num_nodes)), "pieces": {}}
+    piece_settings = dataclasses.replace(s, budget_s=min(s.budget_s, 2.0))
     for name, (fn, args) in pieces.items():
+        if s.breakdown_pieces is not None and name not in s.breakdown_pieces:
+            continue
         compiled, compile_time = compile_timed(fn, *args)
-        t = repeat({name: lambda: compiled(*args)}, dataclasses.replace(s, budget_s=min(s.budget_s, 2.0)))[name]
+        t = repeat({name: lambda: compiled(*args)}, piece_settings)[name]
         flops = count_flops(fn, *args)
         out["pieces"][name] = {**t, "compile_s": compile_time["total_s"], "flops": flops["total"],
                                "flops_per_s": flops["total"] / t["median_s"]}
@@ -664,6 +689,7 @@ def random_graph_arrays(num_graphs: int, n: int, e: int, node_dim: int, edge_dim
 
 def _planner_graph(a: dict) -> PlannerGraph:
     """One graph from the arrays (the planner ignores the route tables: built here, compiled away)."""
+    a = {k: jnp.asarray(v) for k, v in a.items()}
     n, e = a["node_mask"].shape[-1], a["edge_src"].shape[-1]
     return PlannerGraph(
         viewpoint=jnp.zeros((n,), jnp.int32), node_mask=a["node_mask"], visited=a["visited"],
@@ -690,7 +716,8 @@ def measure_scaling(bench: Bench) -> dict[str, Any]:
                                            context[0])["params"]
 
             def loss(p, arrays, context):
-                logits = jax.vmap(lambda a, r: planner.apply({"params": p}, _planner_graph(a), r).logits)(arrays, context)
+                one = lambda a, r: planner.apply({"params": p}, _planner_graph(a), r).logits  # noqa: E731
+                logits = jax.vmap(one)(arrays, context)
                 mask = arrays["node_mask"] & ~arrays["visited"]
                 logp = masked_log_softmax(logits, mask)
                 return -jnp.mean(logp[:, -1])
@@ -700,7 +727,8 @@ def measure_scaling(bench: Bench) -> dict[str, Any]:
             # One repetition suffices for the slow points (full_graph at large N).
             t = repeat({"fb": lambda: compiled(params, arrays, context)}, s, min_reps=1)["fb"]
             out[mode].append({"nodes": n, "edges": e, **t, "compile_s": compile_time["total_s"],
-                              "memory": memory_bytes(compiled), "flops": count_flops(fn, params, arrays, context)["total"]})
+                              "memory": memory_bytes(compiled),
+                              "flops": count_flops(fn, params, arrays, context)["total"]})
     for mode in ("proxy", "full_graph"):
         rows = out[mode]
         if rows:
@@ -740,46 +768,59 @@ def targets(results: dict) -> dict[str, Any]:
 
 
 def format_table(results: dict) -> str:
-    lines = []
-    m = results["machine"]
-    lines.append(f"machine: {m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']}), {m['date']}")
-    lines.append(f"load average at start {m['load_start']}, at end {m.get('load_end')}")
-    mm = results["matmul"]
-    lines.append(f"matmul {mm['size']}^3 f32: {mm['flops_per_s'] / 1e9:.1f} GFLOP/s (median {mm['median_s'] * 1e3:.1f} ms)")
-    lines.append("")
-    lines.append("rollout (Mode.ARGMAX)   jit ep/s   host ep/s   jit/host   compile s   GFLOP/s  %matmul  same traj")
+    """The printed summary of `results` (see README.md for each number)."""
+    gflops = lambda x: x / 1e9  # noqa: E731
+    m, mm = results["machine"], results["matmul"]
+    lines = [
+        f"machine: {m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['backend']}), {m['date']}",
+        f"load average at start {m['load_start']}, at end {m.get('load_end')}; XLA_FLAGS={m.get('xla_flags')!r}",
+        f"matmul {mm['size']}^3 f32: {gflops(mm['flops_per_s']):.1f} GFLOP/s (median {mm['median_s'] * 1e3:.1f} ms)",
+        "",
+        "rollout (Mode.ARGMAX)   jit ep/s   host ep/s   jit/host   compile s   GFLOP/s  %matmul  same traj",
+    ]
     for k in sorted(results["rollout"], key=int):
         r = results["rollout"][k]
         lines.append(
             f"  batch {k:>4}            {r['jit']['episodes_per_s']:8.2f}   {r['host']['episodes_per_s']:9.2f}"
-            f"   {r['speedup_jit_over_host']:8.2f}   {r['compile']['total_s']:9.1f}   {r['flops_per_s'] / 1e9:7.2f}"
+            f"   {r['speedup_jit_over_host']:8.2f}   {r['compile']['total_s']:9.1f}   {gflops(r['flops_per_s']):7.2f}"
             f"  {100 * r['flops_per_s'] / mm['flops_per_s']:6.1f}%  {100 * r['agreement']['same_trajectory']:6.1f}%")
-    tr = results["train"]
-    st, it = tr["step"], tr["iteration"]
-    lines.append("")
-    lines.append(f"train step batch {st['batch']}: {st['median_s']:.3f} s, compile {st['compile']['total_s']:.1f} s, "
-                 f"{st['flops']['total'] / 1e9:.1f} GFLOP -> {st['flops_per_s'] / 1e9:.2f} GFLOP/s "
-                 f"({100 * st['flops_per_s'] / mm['flops_per_s']:.1f}% of matmul)")
-    fw = tr["forward"]
-    lines.append(f"  of which forward (rollout SAMPLE + loss): {fw['median_s']:.3f} s, compile {fw['compile']['total_s']:.1f} s, "
-                 f"{fw['flops']['total'] / 1e9:.1f} GFLOP")
-    lines.append(f"full training iteration batch {it['batch']}: {it['median_s']:.3f} s (compile {it['compile']['total_s']:.1f} s)")
+    for k in sorted(results["rollout"], key=int):
+        w = results["rollout"][k]["work"]
+        lines.append(
+            f"  batch {k:>4} work: decisions {w['decisions_needed_by_batch']}/{w['decisions_computed']} needed, "
+            f"route updates {w['route_updates_needed_by_batch']}/{w['route_updates_computed']} needed by the batch "
+            f"({w['route_updates_needed_per_episode']:.2f} per episode); {w['mean_decisions']:.2f} decisions and "
+            f"{w['mean_route_hops']:.2f} hops per decision on average")
+    st, it = results["train"]["step"], results["train"]["iteration"]
+    lines += [
+        "",
+        f"train step batch {st['batch']}: {st['median_s']:.3f} s, compile {st['compile']['total_s']:.1f} s, "
+        f"{gflops(st['flops']['total']):.1f} GFLOP -> {gflops(st['flops_per_s']):.2f} GFLOP/s "
+        f"({100 * st['flops_per_s'] / mm['flops_per_s']:.1f}% of matmul), "
+        f"compiled memory {st['memory']['total'] / 2 ** 30:.2f} GiB",
+    ]
+    if "forward" in results["train"]:
+        fw = results["train"]["forward"]
+        lines.append(f"  of which forward (rollout SAMPLE + loss): {fw['median_s']:.3f} s, "
+                     f"compile {fw['compile']['total_s']:.1f} s, {gflops(fw['flops']['total']):.1f} GFLOP")
+    lines += [
+        f"full training iteration batch {it['batch']}: {it['median_s']:.3f} s "
+        f"(compile {it['compile']['total_s']:.1f} s)",
+    ]
     bd = results["breakdown"]
     if bd:
-        lines.append("")
-        lines.append(f"breakdown (batch {bd['batch']}, jit + vmap, ~{bd['mean_nodes']:.0f} graph nodes, "
-                     f"{bd['num_route_updates']} route updates)      ms      compile s   GFLOP/s")
+        lines += ["", f"breakdown (batch {bd['batch']}, jit + vmap, capacity N, E = {tuple(bd['capacity'])}, "
+                      f"{bd['num_route_updates']} route updates)   ms    compile s   GFLOP/s"]
         for name, p in bd["pieces"].items():
-            lines.append(f"  {name:<40} {p['median_s'] * 1e3:9.2f}   {p['compile_s']:8.1f}   {p['flops_per_s'] / 1e9:7.2f}")
+            lines.append(f"  {name:<40} {p['median_s'] * 1e3:9.2f}   {p['compile_s']:8.1f}   "
+                         f"{gflops(p['flops_per_s']):7.2f}")
     sc = results["scaling"]
-    lines.append("")
-    lines.append(f"scaling (planner fwd+bwd, batch {sc['batch']}, E = 2N)   N      ms     MiB   t/t(N0)")
+    lines += ["", f"scaling (planner fwd+bwd, batch {sc['batch']}, E = 2N)   N      ms     MiB   t/t(N0)"]
     for mode in ("proxy", "full_graph"):
         for r in sc[mode]:
-            lines.append(f"  {mode:<42} {r['nodes']:5d} {r['median_s'] * 1e3:8.1f} {r['memory']['total'] / 2 ** 20:7.1f}"
-                         f"   {r['time_ratio_to_smallest']:6.2f}")
-    lines.append("")
-    lines.append("targets")
+            lines.append(f"  {mode:<42} {r['nodes']:5d} {r['median_s'] * 1e3:8.1f} "
+                         f"{r['memory']['total'] / 2 ** 20:7.1f}   {r['time_ratio_to_smallest']:6.2f}")
+    lines += ["", "targets"]
     for name, t in results["targets"].items():
         value = t["value"]
         shown = ", ".join(f"{x:.3g}" for x in value) if isinstance(value, list) else f"{value:.3g}"
