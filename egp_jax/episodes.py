@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import json
 import math
 import pathlib
 from typing import Any, Sequence
@@ -26,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from egp_jax.errors import DataError
+from egp_jax.errors import DataError, read_json
 from egp_jax.tokenizer import MAX_TOKENS, Vocabulary, tokenize
 from egp_jax.world import World
 
@@ -112,16 +111,7 @@ def load_r2r_entries(path: str | pathlib.Path) -> list[dict]:
       DataError: unreadable file, malformed JSON, a missing field or a field of the wrong type,
         or a repeated path_id; the message names the file and the entry index.
     """
-    path = pathlib.Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as err:
-        raise DataError(f"{path}: cannot read episode file: {err}") from err
-    try:
-        entries = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise DataError(f"{path}: malformed JSON: {err}") from err
-    return validate_entries(entries, str(path))
+    return validate_entries(read_json(path, "episode file"), str(path))
 
 
 def split_path(data_dir: str | pathlib.Path, split: str, dataset: str = "R2R") -> pathlib.Path:

@@ -2,6 +2,11 @@
 
 Every error names the file (or source) and the problem, so a user can fix the input.
 """
+from __future__ import annotations
+
+import json
+import pathlib
+from typing import Any
 
 
 class DataError(ValueError):
@@ -10,3 +15,22 @@ class DataError(ValueError):
 
 class SubmissionError(DataError):
     """A trajectory (submission) file the official evaluation would reject."""
+
+
+def read_json(path: str | pathlib.Path, what: str, error: type[DataError] = DataError) -> Any:
+    """Parses a JSON file, raising `error` naming the file for an unreadable file or bad JSON.
+
+    Args:
+      path: the file.
+      what: what the file is, for the message ("episode file", "trajectory file").
+      error: the exception class to raise.
+    """
+    path = pathlib.Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise error(f"{path}: cannot read {what}: {err}") from err
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        raise error(f"{path}: malformed JSON: {err}") from err

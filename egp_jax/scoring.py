@@ -24,7 +24,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from egp_jax.episodes import EpisodeSet, instr_ids_of, load_r2r_entries, resolve_path, validate_entries
-from egp_jax.errors import DataError, SubmissionError
+from egp_jax.errors import DataError, SubmissionError, read_json
 from egp_jax.metrics import SUCCESS_DISTANCE
 from egp_jax.world import World, load_world
 
@@ -81,16 +81,7 @@ def read_submission(path: str | pathlib.Path) -> list[dict]:
     Raises:
       SubmissionError: unreadable file, malformed JSON, malformed entries.
     """
-    path = pathlib.Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as err:
-        raise SubmissionError(f"{path}: cannot read trajectory file: {err}") from err
-    try:
-        submission = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise SubmissionError(f"{path}: malformed JSON: {err}") from err
-    return check_submission(submission, str(path))
+    return check_submission(read_json(path, "trajectory file", SubmissionError), str(path))
 
 
 def write_submission(
