@@ -123,7 +123,7 @@ def draw_episode(
     cols = min(5, n)
     rows = math.ceil(n / cols)
     width = max(3.3 * cols, 7.0)  # room for the legend and the instruction
-    fig, axes = plt.subplots(rows, cols, figsize=(width, 3.4 * rows + 1.2), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(width, 3.8 * rows + 1.2), squeeze=False)
     xy = positions[:, :2]
     shown = np.concatenate([reference, trajectory, node_viewpoint[snapshots[-1].node_mask]]) if snapshots else reference
     lo, hi = xy[shown].min(axis=0), xy[shown].max(axis=0)
@@ -185,7 +185,7 @@ def draw_episode(
     legend_rows = math.ceil(len(labels) / ncol)
     title_rows = title.count("\n") + 1
     height = fig.get_figheight()
-    fig.tight_layout(rect=(0, 0.03 + 0.35 * legend_rows / height, 1, 1 - (0.1 + 0.17 * title_rows) / height))
+    fig.tight_layout(h_pad=2.5, rect=(0, 0.03 + 0.35 * legend_rows / height, 1, 1 - (0.1 + 0.17 * title_rows) / height))
     out_path = pathlib.Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_path, dpi=110)
