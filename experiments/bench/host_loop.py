@@ -459,7 +459,7 @@ class HostLoopRollout:
                 params, arrays.node_mask, arrays.visited, arrays.node_embedding, arrays.edge_src, arrays.edge_dst,
                 arrays.edge_type, arrays.edge_feature, arrays.edge_mask, current, h, text_context))
 
-            walks: dict[int, list[tuple[int, np.ndarray]]] = {}
+            walks: dict[int, list[tuple[np.ndarray, tuple[int, np.float32]]]] = {}
             for b in live:
                 g = graphs[b]
                 out_logits[b, step], out_mask[b, step] = logits[b], action_mask[b]
@@ -489,14 +489,17 @@ class HostLoopRollout:
         )
 
     def _walk(self, ep, b, g, route, scan, viewpoint, heading, elevation, traj, dtw, prev_action, num_invalid):
-        """Walks `route` (node slots) hop by hop; returns (action feature, state) per intermediate hop.
+        """Walks episode b along `route` (node slots), hop by hop, updating its state in place.
 
-        Each hop's action feature is the target's candidate input seen from the node it leaves.
+        Each hop's action feature is the target's candidate input seen from the node it leaves;
+        it becomes the decoder's previous action. Returns, for the intermediate hops whose
+        observations update the decoder (the last `num_route_updates`), (action feature,
+        (viewpoint, heading) arrived at).
         """
         world = self.world
         hops = []
         for slot in route:
-            here, target = int(viewpoint[b]), int(self.graph_viewpoint(g, slot))
+            here, target = int(viewpoint[b]), int(g.a.viewpoint[g.b, slot])
             row = world.neighbors[scan[b], here]
             k = np.flatnonzero(world.neighbor_mask[scan[b], here] & (row == target))
             if len(k) == 0:
@@ -507,8 +510,7 @@ class HostLoopRollout:
             angle = angle_features(hd - heading[b], el - elevation[b])
             feature = np.concatenate([view, angle]).astype(np.float32)
             viewpoint[b], heading[b], elevation[b] = target, hd, 0.0
-            if len(traj[b]) < self.config.max_trajectory_len:
-                traj[b].append((target, float(hd), 0.0))
+            traj[b].append((target, float(hd), 0.0))
             dtw[b : b + 1] = _dtw_extend(dtw[b : b + 1], world.distances[scan[b], target, ep.path[b]][None],
                                          ep.path_mask[b][None])
             prev_action[b] = feature
@@ -517,10 +519,6 @@ class HostLoopRollout:
         intermediate = hops[:-1]
         keep = self.config.num_route_updates
         return intermediate[len(intermediate) - keep:] if keep else []
-
-    @staticmethod
-    def graph_viewpoint(g: _EpisodeGraph, slot: int) -> int:
-        return int(g.a.viewpoint[g.b, slot])
 
     def _route_updates(self, params, ep, text, h, c, walks):
         """Decoder steps along the jumps, batched: round u updates every episode with a u-th hop."""
@@ -616,6 +614,7 @@ def _routes(parent: np.ndarray, depth: np.ndarray, targets: np.ndarray) -> np.nd
 
 
 def _trajectory_arrays(traj: list[list[tuple[int, float, float]]], max_len: int) -> Trajectory:
+    """Padded [B, H] trajectories; entries past H are cut and flagged in `overflow`."""
     bsz = len(traj)
     viewpoint = np.zeros((bsz, max_len), np.int32)
     heading = np.zeros((bsz, max_len), np.float32)
@@ -627,7 +626,7 @@ def _trajectory_arrays(traj: list[list[tuple[int, float, float]]], max_len: int)
             viewpoint[b, j], heading[b, j], elevation[b, j] = entries[j]
         mask[b, :m] = True
     return Trajectory(viewpoint=viewpoint, heading=heading, elevation=elevation, mask=mask,
-                      overflow=np.zeros((bsz,), bool))
+                      overflow=np.array([len(entries) > max_len for entries in traj]))
 
 
 __all__ = ["HostLoopRollout", "HostNetwork", "HostWorld", "Observations", "angle_features", "observe"]

@@ -74,6 +74,7 @@ class BenchSettings:
     """What `make bench` measures and how often.
 
     Attributes:
+      name: "full" or "quick" (a resumed run only reuses sections of the same name).
       config: the run configuration whose sizes are measured (the `r2r` preset).
       feature_size: synthetic view-feature size F (candidate inputs are F + 128).
       split: the episodes rolled out (real R2R graphs).
@@ -91,6 +92,7 @@ class BenchSettings:
       breakdown_pieces: the breakdown's pieces to time (None: all; each piece is a compile).
     """
 
+    name: str
     config: Config
     feature_size: int = 2048
     split: str = "val_unseen"
@@ -110,7 +112,7 @@ class BenchSettings:
 
 
 def full_settings() -> BenchSettings:
-    return BenchSettings(config=configs.get("r2r"))
+    return BenchSettings(name="full", config=configs.get("r2r"))
 
 
 def quick_settings() -> BenchSettings:
@@ -118,7 +120,7 @@ def quick_settings() -> BenchSettings:
     tiny = configs.get("tiny")
     cfg = dataclasses.replace(tiny, rollout=dataclasses.replace(tiny.rollout, max_decisions=3))
     return BenchSettings(
-        config=cfg, feature_size=16, rollout_batches=(2,), train_batch=2, iteration_batch=2,
+        name="quick", config=cfg, feature_size=16, rollout_batches=(2,), train_batch=2, iteration_batch=2,
         breakdown_batch=2, breakdown_decisions=2, scaling_sizes=(16,), scaling_batch=2, matmul_size=128,
         min_reps=1, max_reps=1, budget_s=0.0, measure_forward=False,
         breakdown_pieces=("observe", "decoder step", "planner"),
@@ -147,7 +149,7 @@ class Watchdog:
             if time.monotonic() - self.last > self.timeout_s:
                 print(f"experiments/bench/run.py: no progress for {self.timeout_s:.0f} s (an XLA CPU hang?), "
                       f"attempt {self.attempt} of {MAX_ATTEMPTS}", file=sys.stderr, flush=True)
-                faulthandler.dump_traceback(all_threads=False)
+                faulthandler.dump_traceback(all_threads=True)
                 sys.stdout.flush()
                 if self.restart_argv is not None and self.attempt < MAX_ATTEMPTS:
                     argv = [sys.executable, "-m", "experiments.bench.run", *self.restart_argv,
@@ -879,14 +881,14 @@ def run(settings: BenchSettings, out_dir: pathlib.Path, data_dir: pathlib.Path,
     done: dict[str, Any] = {}
     if resume and partial_path.is_file():
         saved = json.loads(partial_path.read_text())
-        if saved.get("settings_name") == settings.config.name and saved.get("quick") == (settings.max_reps == 1):
+        if saved.get("settings") == settings.name:
             done = saved.get("sections", {})
             results["machine"]["resumed_sections"] = sorted(done)
             results["machine"]["load_start"] = saved.get("load_start", results["machine"]["load_start"])
-    partial = {"settings_name": settings.config.name, "quick": settings.max_reps == 1,
-               "load_start": results["machine"]["load_start"], "sections": dict(done)}
+    partial = {"settings": settings.name, "load_start": results["machine"]["load_start"], "sections": dict(done)}
     results["settings"] = {
-        "config": settings.config.name, "feature_size": settings.feature_size, "split": settings.split,
+        "name": settings.name, "config": settings.config.name, "feature_size": settings.feature_size,
+        "split": settings.split,
         "rollout_batches": settings.rollout_batches, "train_batch": settings.train_batch,
         "iteration_batch": settings.iteration_batch, "breakdown_batch": settings.breakdown_batch,
         "scaling_sizes": settings.scaling_sizes, "scaling_batch": settings.scaling_batch,
