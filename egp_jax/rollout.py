@@ -59,6 +59,11 @@ class RolloutConfig:
     visited nodes). Along a jump the decoder is updated on every intermediate hop
     (`update_along_route`, as the paper) or, with `max_route_updates = u`, on the last u of them:
     a speed knob, since under vmap each possible update is computed for every episode.
+
+    `early_exit` (greedy `Mode.ARGMAX` rollouts only) runs the decisions and each jump's decoder
+    updates as `lax.while_loop`s that stop once no episode of the batch needs another one, instead
+    of scanning every slot: the same outputs, less work. It is not reverse-differentiable, so
+    sampled (training) rollouts always scan.
     """
 
     max_decisions: int = 10
@@ -69,6 +74,7 @@ class RolloutConfig:
     update_along_route: bool = True
     max_route_updates: int | None = None
     supervision: Supervision = Supervision.GRAPH_NDTW
+    early_exit: bool = True
 
     @property
     def capacity(self) -> tuple[int, int]:
@@ -228,8 +234,23 @@ def walk_route(ctx: _Context, carry: EpisodeCarry, hops: jax.Array, hop_mask: ja
         return _select(h.update, updated, decoder), None
 
     final_action = carry.decoder.prev_action
-    decoder, _ = jax.lax.scan(update, carry.decoder, _Hop(observations, features[index], use))
+    pending = _Hop(observations, features[index], use)
+    if _exits_early(ctx):
+        # `use` is a prefix: stop after the last needed update (under vmap, the batch's last).
+        num_needed = jnp.sum(use.astype(jnp.int32))
+
+        def update_while(state):
+            i, decoder = state
+            return i + 1, update(decoder, jax.tree.map(lambda x: x[i], pending))[0]
+
+        _, decoder = jax.lax.while_loop(lambda state: state[0] < num_needed, update_while, (0, carry.decoder))
+    else:
+        decoder, _ = jax.lax.scan(update, carry.decoder, pending)
     return carry._replace(decoder=decoder.replace(prev_action=final_action))
+
+
+def _exits_early(ctx: _Context) -> bool:
+    return ctx.config.early_exit and ctx.mode is Mode.ARGMAX
 
 
 def decision_step(ctx: _Context, carry: EpisodeCarry, step: jax.Array) -> tuple[EpisodeCarry, DecisionRecord]:
@@ -281,20 +302,33 @@ def decision_step(ctx: _Context, carry: EpisodeCarry, step: jax.Array) -> tuple[
         action = jnp.argmax(logits).astype(jnp.int32)
     stop = action == current
 
+    active = ~sim_state.ended
     moved = carry._replace(decoder=decoder, graph=graph, key=key)
-    walked = walk_route(ctx, moved, routes[action], route_masks[action] & (action != current))
+    # A finished episode walks nothing (its result is discarded below): under vmap, its route
+    # would otherwise lengthen the batch's early-exit loops.
+    walked = walk_route(ctx, moved, routes[action], route_masks[action] & (action != current) & active)
     stopped = moved._replace(sim_state=simulator.end(sim_state))
     new = _select(stop, stopped, walked)
     # The decision budget is spent: the episode ends where it stands.
     new = new._replace(sim_state=_select(step == cfg.max_decisions - 1, simulator.end(new.sim_state), new.sim_state))
 
-    active = ~sim_state.ended
     record = DecisionRecord(
         logits=logits, action_mask=action_mask, action=action, target=target, active=active,
         stop=stop & active, num_nodes=jnp.sum(graph.node_mask.astype(jnp.int32)),
         route_hops=jnp.where(stop | ~active, 0, jnp.sum(route_masks[action].astype(jnp.int32))),
     )
+    record = _select(active, record, inactive_record(carry.graph))
     return _select(active, new, carry._replace(key=key)), record
+
+
+def inactive_record(graph: PlannerGraph) -> DecisionRecord:
+    """What a decision after the episode ended records: no valid action, nothing walked."""
+    n = graph.max_nodes
+    return DecisionRecord(
+        logits=jnp.full((n,), NEG), action_mask=jnp.zeros((n,), bool), action=graph.current,
+        target=graph.current, active=jnp.zeros((), bool), stop=jnp.zeros((), bool),
+        num_nodes=jnp.sum(graph.node_mask.astype(jnp.int32)), route_hops=jnp.zeros((), jnp.int32),
+    )
 
 
 def rollout_episode(
@@ -320,7 +354,28 @@ def rollout_episode(
         trajectory=trajectory_lib.start(sim_state, config.max_trajectory_len), dtw_row=dtw_row, key=key,
     )
     ctx = _Context(agent, params, config, sim_params, episode, text, mode)
-    return jax.lax.scan(lambda c, t: decision_step(ctx, c, t), carry, jnp.arange(config.max_decisions))
+    if not _exits_early(ctx):
+        return jax.lax.scan(lambda c, t: decision_step(ctx, c, t), carry, jnp.arange(config.max_decisions))
+
+    # Decisions after the end would record `inactive_record`s of the final graph: fill the
+    # buffer with those afterwards, and loop only while the episode (under vmap: any) runs.
+    def body(state):
+        step, c, records = state
+        c, record = decision_step(ctx, c, step)
+        return step + 1, c, jax.tree.map(lambda buf, r: buf.at[step].set(r), records, record)
+
+    empty = jax.tree.map(
+        lambda x: jnp.zeros((config.max_decisions, *x.shape), x.dtype), inactive_record(carry.graph)
+    )
+    num_steps, carry, records = jax.lax.while_loop(
+        lambda state: (state[0] < config.max_decisions) & ~state[1].sim_state.ended, body, (0, carry, empty)
+    )
+    after = inactive_record(carry.graph)
+    ran = jnp.arange(config.max_decisions) < num_steps
+    records = jax.tree.map(
+        lambda r, a: jnp.where(ran.reshape((-1,) + (1,) * a.ndim), r, a[None]), records, after
+    )
+    return carry, records
 
 
 def rollout(

@@ -107,7 +107,8 @@ def test_quick_bench_runs_end_to_end(shared_data, tmp_path):
     for size, r in results["rollout"].items():
         assert r["jit"]["episodes_per_s"] > 0 and r["host"]["episodes_per_s"] > 0, size
         assert r["agreement"]["same_trajectory"] == 1.0, size  # real graphs: the same trajectories
-        assert r["flops"]["total"] > 0
+        assert r["flops_scan"]["total"] > 0 and r["jit_scan"]["episodes_per_s"] > 0
+        assert r["agreement_scan"]["same_trajectory"] == 1.0, size  # early exit changes nothing
     assert results["train"]["step"]["flops"]["total"] > 0
     assert results["breakdown"]["pieces"] and results["scaling"]["proxy"] and results["scaling"]["full_graph"]
     assert results["targets"]

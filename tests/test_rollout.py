@@ -139,3 +139,36 @@ def test_more_node_capacity_does_not_change_the_rollout():
     np.testing.assert_array_equal(np.asarray(a.trajectory.viewpoint), np.asarray(b.trajectory.viewpoint))
     n = CONFIG.capacity[0]
     np.testing.assert_allclose(np.asarray(a.logits), np.asarray(b.logits)[..., :n], rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("policy", [PolicyKind.EGP, PolicyKind.LOCAL], ids=["egp", "local"])
+@pytest.mark.parametrize("max_route_updates", [None, 1], ids=["all_updates", "one_update"])
+def test_early_exit_gives_the_same_rollout_as_scanning_every_slot(policy, max_route_updates):
+    config = dataclasses.replace(CONFIG, max_route_updates=max_route_updates)
+    _, sim_params, agent, _, batch = _setup(policy, config)
+    # Initialisations (found by trying seeds) under which the greedy episodes end at different
+    # decisions and EGP's jumps walk multi-hop routes: what the early-exit loops skip.
+    seed = {PolicyKind.EGP: 3, PolicyKind.LOCAL: 2}[policy]
+    params = rollout_lib.init_params(agent, config, sim_params, jax.tree.map(lambda x: x[0], batch), jax.random.key(seed))
+    params = jax.tree.map(lambda x: 3.0 * x, params)
+    run = lambda cfg: jax.device_get(jax.jit(  # noqa: E731
+        lambda p, b: rollout_lib.rollout(agent, p, cfg, sim_params, b, jax.random.key(0), Mode.ARGMAX)
+    )(params, batch))
+    fast, full = run(config), run(dataclasses.replace(config, early_exit=False))
+    lengths = full.active.sum(1)
+    assert lengths.min() < lengths.max() < CONFIG.max_decisions + 1
+    assert policy is PolicyKind.LOCAL or (full.route_hops > 2).any()
+    for path, a in jax.tree_util.tree_leaves_with_path(fast):
+        b = full
+        for key in path:
+            b = getattr(b, key.name)
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5, err_msg=jax.tree_util.keystr(path))
+
+
+def test_early_exit_is_refused_by_nothing_it_cannot_differentiate():
+    """Sampled (training) rollouts scan, so their gradient exists with early_exit on."""
+    config = dataclasses.replace(CONFIG, early_exit=True)
+    _, sim_params, agent, params, batch = _setup(config=config)
+    grads = jax.jit(jax.grad(lambda p: rollout_lib.imitation_loss(
+        rollout_lib.rollout(agent, p, config, sim_params, batch, jax.random.key(3), Mode.SAMPLE))))(params)
+    assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree.leaves(grads))

@@ -79,6 +79,7 @@ class BenchSettings:
       feature_size: synthetic view-feature size F (candidate inputs are F + 128).
       split: the episodes rolled out (real R2R graphs).
       rollout_batches: batch sizes of the throughput comparison.
+      rollout_min_episodes: smaller batch sizes run several batches of different episodes.
       train_batch: batch of the train-step measurement.
       iteration_batch: batch of the full-training-iteration measurement (the original's 28).
       breakdown_batch: batch at which the pieces of a decision are timed.
@@ -97,6 +98,7 @@ class BenchSettings:
     feature_size: int = 2048
     split: str = "val_unseen"
     rollout_batches: tuple[int, ...] = (1, 16, 64)
+    rollout_min_episodes: int = 8
     train_batch: int = 64
     iteration_batch: int = 28
     breakdown_batch: int = 16
@@ -120,7 +122,7 @@ def quick_settings() -> BenchSettings:
     tiny = configs.get("tiny")
     cfg = dataclasses.replace(tiny, rollout=dataclasses.replace(tiny.rollout, max_decisions=3))
     return BenchSettings(
-        name="quick", config=cfg, feature_size=16, rollout_batches=(2,), train_batch=2, iteration_batch=2,
+        name="quick", config=cfg, feature_size=16, rollout_batches=(2,), rollout_min_episodes=2, train_batch=2, iteration_batch=2,
         breakdown_batch=2, breakdown_decisions=2, scaling_sizes=(16,), scaling_batch=2, matmul_size=128,
         min_reps=1, max_reps=1, budget_s=0.0, measure_forward=False,
         breakdown_pieces=("observe", "decoder step", "planner"),
@@ -435,38 +437,60 @@ def work_statistics(out, config) -> dict[str, float]:
 
 
 def measure_rollout(bench: Bench) -> dict[str, Any]:
-    """Jitted evaluation rollout against the host loop, per batch size."""
+    """Jitted evaluation rollout against the host loop, per batch size.
+
+    The jitted rollout is timed twice: as used (`early_exit`: while-loops stop once no episode
+    needs another decision or route update) and scanning every slot (`early_exit=False`), whose
+    FLOPs are exact and give the roofline. Below `rollout_min_episodes`, several batches of
+    different episodes are run one after another so that one short episode does not decide the
+    comparison.
+    """
     cfg, agent, sp = bench.cfg, bench.agent, bench.dataset.sim_params
     key = jax.random.key(1)
     host = HostLoopRollout(agent, cfg.rollout, sp)
+    scan_config = dataclasses.replace(cfg.rollout, early_exit=False)
 
     def jitted(params, sim_params, batch, key):
         return rollout_lib.rollout(agent, params, cfg.rollout, sim_params, batch, key, Mode.ARGMAX)
 
+    def jitted_scan(params, sim_params, batch, key):
+        return rollout_lib.rollout(agent, params, scan_config, sim_params, batch, key, Mode.ARGMAX)
+
     out = {}
     for size in bench.settings.rollout_batches:
-        batch = bench.batch(size)
-        compiled, compile_time = compile_timed(jitted, bench.params, sp, batch, key)
-        ref = jax.block_until_ready(compiled(bench.params, sp, batch, key))
+        batches = [bench.batch(size, seed=i) for i in range(max(1, -(-bench.settings.rollout_min_episodes // size)))]
+        compiled, compile_time = compile_timed(jitted, bench.params, sp, batches[0], key)
+        compiled_scan, scan_compile = compile_timed(jitted_scan, bench.params, sp, batches[0], key)
+        refs = [jax.device_get(compiled(bench.params, sp, b, key)) for b in batches]
+        scans = [jax.device_get(compiled_scan(bench.params, sp, b, key)) for b in batches]
         t0 = time.perf_counter()
-        first = host(bench.params, batch)
+        firsts = [host(bench.params, b) for b in batches]
         host_first = time.perf_counter() - t0
-        t = repeat({"jit": lambda: compiled(bench.params, sp, batch, key),
-                    "host": lambda: host(bench.params, batch)}, bench.settings)
-        flops = count_flops(jitted, bench.params, sp, batch, key)
-        active = np.asarray(ref.active)
+        t = repeat({"jit": lambda: [compiled(bench.params, sp, b, key) for b in batches],
+                    "jit_scan": lambda: [compiled_scan(bench.params, sp, b, key) for b in batches],
+                    "host": lambda: [host(bench.params, b) for b in batches]}, bench.settings)
+        flops = count_flops(jitted_scan, bench.params, sp, batches[0], key)
+        episodes = size * len(batches)
+        agreement = [_agreement(r, h) for r, h in zip(refs, firsts)]
+        agreement_scan = [_agreement(r, jax.tree.map(np.asarray, s)) for r, s in zip(refs, scans)]
+        work = [work_statistics(r, cfg.rollout) for r in refs]
         out[str(size)] = {
-            "batch": size,
-            "jit": {**t["jit"], "episodes_per_s": size / t["jit"]["median_s"]},
-            "host": {**t["host"], "episodes_per_s": size / t["host"]["median_s"],
+            "batch": size, "num_batches": len(batches), "episodes": episodes,
+            "jit": {**t["jit"], "episodes_per_s": episodes / t["jit"]["median_s"]},
+            "jit_scan": {**t["jit_scan"], "episodes_per_s": episodes / t["jit_scan"]["median_s"]},
+            "host": {**t["host"], "episodes_per_s": episodes / t["host"]["median_s"],
                      "first_call_s": host_first},
             "speedup_jit_over_host": t["host"]["median_s"] / t["jit"]["median_s"],
-            "compile": compile_time,
+            "speedup_early_exit": t["jit_scan"]["median_s"] / t["jit"]["median_s"],
+            "compile": compile_time, "compile_scan": scan_compile,
             "memory": memory_bytes(compiled),
-            "flops": flops, "xla_cost": xla_cost(compiled),
-            "flops_per_s": flops["total"] / t["jit"]["median_s"],
-            "agreement": _agreement(ref, first),
-            "work": work_statistics(ref, cfg.rollout),
+            "flops_scan": flops, "xla_cost_scan": xla_cost(compiled_scan),
+            "flops_per_s_scan": flops["total"] * len(batches) / t["jit_scan"]["median_s"],
+            "agreement": {k: min(a[k] for a in agreement) if k != "max_logit_diff" else max(a[k] for a in agreement)
+                          for k in agreement[0]},
+            "agreement_scan": {k: min(a[k] for a in agreement_scan) if k != "max_logit_diff"
+                               else max(a[k] for a in agreement_scan) for k in agreement_scan[0]},
+            "work": {k: float(np.mean([w[k] for w in work])) for k in work[0]},
         }
     return out
 
@@ -778,19 +802,23 @@ def format_table(results: dict) -> str:
         f"load average at start {m['load_start']}, at end {m.get('load_end')}; XLA_FLAGS={m.get('xla_flags')!r}",
         f"matmul {mm['size']}^3 f32: {gflops(mm['flops_per_s']):.1f} GFLOP/s (median {mm['median_s'] * 1e3:.1f} ms)",
         "",
-        "rollout (Mode.ARGMAX)   jit ep/s   host ep/s   jit/host   compile s   GFLOP/s  %matmul  same traj",
+        "rollout (Mode.ARGMAX)  episodes  jit ep/s  scan ep/s  host ep/s  jit/host  compile s"
+        "  scan GFLOP/s  %matmul  same traj",
     ]
     for k in sorted(results["rollout"], key=int):
         r = results["rollout"][k]
         lines.append(
-            f"  batch {k:>4}            {r['jit']['episodes_per_s']:8.2f}   {r['host']['episodes_per_s']:9.2f}"
-            f"   {r['speedup_jit_over_host']:8.2f}   {r['compile']['total_s']:9.1f}   {gflops(r['flops_per_s']):7.2f}"
-            f"  {100 * r['flops_per_s'] / mm['flops_per_s']:6.1f}%  {100 * r['agreement']['same_trajectory']:6.1f}%")
+            f"  batch {k:>4}           {r['episodes']:5d}  {r['jit']['episodes_per_s']:8.2f}"
+            f"   {r['jit_scan']['episodes_per_s']:8.2f}   {r['host']['episodes_per_s']:8.2f}"
+            f"  {r['speedup_jit_over_host']:8.2f}   {r['compile']['total_s']:8.1f}"
+            f"   {gflops(r['flops_per_s_scan']):10.2f}  {100 * r['flops_per_s_scan'] / mm['flops_per_s']:6.1f}%"
+            f"  {100 * r['agreement']['same_trajectory']:6.1f}%")
     for k in sorted(results["rollout"], key=int):
         w = results["rollout"][k]["work"]
         lines.append(
-            f"  batch {k:>4} work: decisions {w['decisions_needed_by_batch']}/{w['decisions_computed']} needed, "
-            f"route updates {w['route_updates_needed_by_batch']}/{w['route_updates_computed']} needed by the batch "
+            f"  batch {k:>4} work (mean over batches): decisions {w['decisions_needed_by_batch']:.1f}/"
+            f"{w['decisions_computed']:.0f} needed, route updates {w['route_updates_needed_by_batch']:.1f}/"
+            f"{w['route_updates_computed']:.0f} needed by the batch "
             f"({w['route_updates_needed_per_episode']:.2f} per episode); {w['mean_decisions']:.2f} decisions and "
             f"{w['mean_route_hops']:.2f} hops per decision on average")
     st, it = results["train"]["step"], results["train"]["iteration"]
