@@ -59,6 +59,10 @@ class EdgeList:
     weight: jax.Array  # [E, F] float32 connectivity M[src, dst, n] per type, >= 0, 0 on padding
     feature: jax.Array  # [E, De] float32 edge embedding, 0 on padding
     mask: jax.Array  # [E] bool real edges
+    # [E] int32, or None. When given, `weight` must be one_hot(edge_type) on real edges: each
+    # edge then computes the message function of its own type only (the agent's graph), not all
+    # F of them weighted by zeros (the soft proxy graph).
+    edge_type: jax.Array | None = None
 
     @property
     def num_types(self) -> int:
@@ -66,14 +70,15 @@ class EdgeList:
 
 
 def edges_from_graph(graph: PlannerGraph) -> EdgeList:
-    """The planner graph's edge list with one-hot type weights.
+    """The planner graph's edge list with one-hot type weights (and its types: `EdgeList.edge_type`).
 
-    An edge only counts if its mask is set and both endpoints are in range and real, so a
-    malformed padding row can never reach a real node.
+    An edge only counts if its mask is set, its type is valid and both endpoints are in range and
+    real, so a malformed padding row can never reach a real node.
     """
     n = graph.max_nodes
     src, dst = graph.edge_src, graph.edge_dst
     in_range = (src >= 0) & (src < n) & (dst >= 0) & (dst < n)
+    in_range = in_range & (graph.edge_type >= 0) & (graph.edge_type < NUM_EDGE_TYPES)
     src = jnp.where(in_range, src, 0)
     dst = jnp.where(in_range, dst, 0)
     mask = graph.edge_mask & in_range & graph.node_mask[src] & graph.node_mask[dst]
@@ -84,6 +89,7 @@ def edges_from_graph(graph: PlannerGraph) -> EdgeList:
         weight=jnp.where(mask[:, None], weight, 0.0),
         feature=jnp.where(mask[:, None], graph.edge_feature, 0.0),
         mask=mask,
+        edge_type=jnp.clip(graph.edge_type, 0, NUM_EDGE_TYPES - 1).astype(jnp.int32),
     )
 
 
@@ -150,12 +156,58 @@ class Incidence:
             return x[index]
         return jnp.einsum("en,n...->e...", one_hot, x, precision=jax.lax.Precision.HIGHEST)
 
+    def gather_typed(self, x: jax.Array, end: str, edge_type: jax.Array) -> jax.Array:
+        """x [N, F, d] -> [E, d]: row `edge_type[e]` of x at each edge's `end` (masked edges as
+        in `gather`)."""
+        num_types = x.shape[1]
+        if self.src_one_hot is None:
+            index = self.src if end == "src" else self.dst
+            return x.reshape(-1, x.shape[-1])[index * num_types + edge_type]
+        picked = jax.nn.one_hot(edge_type, num_types, dtype=x.dtype)
+        return jnp.einsum("ef,efd->ed", picked, self.gather(x, end))
+
     def scatter_sum(self, messages: jax.Array, end: str) -> jax.Array:
         """messages [E, ...] -> [N, ...] summed at each edge's `end` (masked edges must be 0)."""
         index, one_hot = (self.src, self.src_one_hot) if end == "src" else (self.dst, self.dst_one_hot)
         if one_hot is None:
             return jax.ops.segment_sum(messages, index, num_segments=self.num_nodes)
         return jnp.einsum("en,e...->n...", one_hot, messages, precision=jax.lax.Precision.HIGHEST)
+
+
+def _project_on_edges(num_nodes: int, num_edges: int, num_types: int, d: int, typed: bool,
+                      incidence: Incidence) -> bool:
+    """Whether to gather node states to the edges and project there, rather than project on the
+    nodes and gather the projections: whichever moves and multiplies less (both compute the same
+    messages). Costs in multiply-adds per step; an index-mode gather counts one per element
+    moved. On the agent's graph (E ~ 2N, one-hot gathers) the edge side wins; on the proxy graph
+    (E = N'^2) and in index mode the node side does."""
+    f = num_types
+    one_hot = incidence.src_one_hot is not None
+    per_element = num_nodes if one_hot else 1  # a one-hot gather multiplies over all N nodes
+    gathered = f * d if not typed else d  # per edge and per gather, on the node side
+    on_edges = 2 * num_edges * d * per_element + 4 * num_edges * d * f * d
+    on_nodes = 2 * num_nodes * d * 2 * f * d + 4 * num_edges * gathered * per_element
+    return on_edges < on_nodes
+
+
+class _TypedProjection(nn.Module):
+    """x [..., Din] -> [..., T, d]: one linear map per message-function type, no bias. Called
+    with a slice of the types, it computes only those (the parameter is the full [Din, T, d]
+    kernel, laid out as `nn.DenseGeneral((T, d), use_bias=False)`'s)."""
+
+    num_types: int
+    features: int
+    dtype: Any = None
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, types: slice = slice(None)) -> jax.Array:
+        shape = (x.shape[-1], self.num_types, self.features)
+        init = lambda key, shape, dtype: nn.initializers.lecun_normal()(  # noqa: E731
+            key, (shape[0], shape[1] * shape[2]), dtype).reshape(shape)
+        kernel = self.param("kernel", init, shape, self.param_dtype)
+        dtype = self.dtype or jnp.result_type(x, kernel)
+        return jnp.einsum("...i,itd->...td", x.astype(dtype), kernel[:, types].astype(dtype))
 
 
 class GNN(nn.Module):
@@ -212,39 +264,45 @@ class GNN(nn.Module):
             edge_context = nn.Dense(d, use_bias=False, name="edge_context", **dense)(context)
             e1 = act(nn.Dense(d, name="edge_input", **dense)(feature) + edge_context[None, :])
             # Types [0, F) are received at dst (M), types [F, 2F) at src (Mᵀ).
-            shape = (2 * num_types, d)
-            edge_term = nn.DenseGeneral(shape, name="message_edge", **dense)(e1)  # [E, 2F, d]
-            receiver = nn.DenseGeneral(shape, use_bias=False, name="message_receiver", **dense)
-            sender = nn.DenseGeneral(shape, use_bias=False, name="message_sender", **dense)
+            edge_term = nn.DenseGeneral((2 * num_types, d), name="message_edge", **dense)(e1)  # [E, 2F, d]
+            receiver = _TypedProjection(2 * num_types, d, name="message_receiver", **dense)
+            sender = _TypedProjection(2 * num_types, d, name="message_sender", **dense)
             aggregator = nn.GRUCell(d, recurrent_kernel_init=TORCH_RNN_INIT, name="aggregator", **dense)
             of_m, of_mt = slice(0, num_types), slice(num_types, 2 * num_types)  # M types, Mᵀ types
+            typed = edges.edge_type is not None
+            edge_type = jnp.clip(edges.edge_type, 0, num_types - 1) if typed else None
+            # Typed edges carry one message function each: select it before the nonlinearity
+            # (exact: one weight is 1, the others 0), so activations are [E, d], not [E, F, d].
+            select = (lambda x: jnp.einsum("ef,efd->ed", weight, x)) if typed else (lambda x: x)
+            edge_at_dst, edge_at_src = select(edge_term[:, of_m]), select(edge_term[:, of_mt])
 
-            def deliver(pre_activation, end):  # [E, F, d] -> [N, d] summed at the receivers
-                message = jnp.einsum("ef,efd->ed", weight, act(pre_activation))
+            def deliver(pre_activation, end):  # [E, (F,) d] -> [N, d] summed at the receivers
+                if typed:
+                    message = act(pre_activation)
+                else:
+                    message = jnp.einsum("ef,efd->ed", weight, act(pre_activation))
                 message = jnp.where(edges.mask[:, None], message, 0.0)
                 return incidence.scatter_sum(message, end)
 
-            # With one-hot incidence a gather costs E * N per feature, so on the agent's graph
-            # (E ~ 2N) it is cheaper to gather the d-dim node states and project on the edges
-            # than to project on the nodes and gather 2F * d features; on the small proxy graph
-            # (E = N'^2) the other order wins. Both orders compute the same messages.
-            project_on_edges = incidence.src_one_hot is not None and (
-                2 * num_edges * num_nodes * d + 4 * num_edges * d * 2 * num_types * d
-                < 4 * num_nodes * d * 2 * num_types * d + 4 * num_edges * num_nodes * num_types * d
-            )
+            project_on_edges = _project_on_edges(num_nodes, num_edges, num_types, d, typed, incidence)
             for _ in range(self.num_steps):
                 if project_on_edges:
                     h_src, h_dst = incidence.gather(h, "src"), incidence.gather(h, "dst")  # [E, d]
-                    recv_dst, send_src = receiver(h_dst), sender(h_src)  # [E, 2F, d]
-                    recv_src, send_dst = receiver(h_src), sender(h_dst)
-                    at_dst = recv_dst[:, of_m] + send_src[:, of_m] + edge_term[:, of_m]
-                    at_src = recv_src[:, of_mt] + send_dst[:, of_mt] + edge_term[:, of_mt]
+                    at_dst = select(receiver(h_dst, of_m) + sender(h_src, of_m))
+                    at_src = select(receiver(h_src, of_mt) + sender(h_dst, of_mt))
+                elif typed:
+                    as_receiver, as_sender = receiver(h), sender(h)  # [N, 2F, d]
+                    at_dst = (incidence.gather_typed(as_receiver[:, of_m], "dst", edge_type)
+                              + incidence.gather_typed(as_sender[:, of_m], "src", edge_type))
+                    at_src = (incidence.gather_typed(as_receiver[:, of_mt], "src", edge_type)
+                              + incidence.gather_typed(as_sender[:, of_mt], "dst", edge_type))
                 else:
                     as_receiver, as_sender = receiver(h), sender(h)  # [N, 2F, d]
                     at_dst = (incidence.gather(as_receiver[:, of_m], "dst")
-                              + incidence.gather(as_sender[:, of_m], "src") + edge_term[:, of_m])
+                              + incidence.gather(as_sender[:, of_m], "src"))
                     at_src = (incidence.gather(as_receiver[:, of_mt], "src")
-                              + incidence.gather(as_sender[:, of_mt], "dst") + edge_term[:, of_mt])
+                              + incidence.gather(as_sender[:, of_mt], "dst"))
+                at_dst, at_src = at_dst + edge_at_dst, at_src + edge_at_src
                 h, _ = aggregator(h, deliver(at_dst, "dst") + deliver(at_src, "src"))
         out = nn.Dense(self.out_dim, use_bias=self.out_bias, name="output", **dense)(h)
         return jnp.where(node_mask[:, None], out, 0.0)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import invariants
+from egp_jax import gnn as gnn_lib
 from egp_jax.gnn import GNN, edges_from_graph, fully_connected_edges
 from egp_jax.graph import NUM_EDGE_TYPES, EdgeType
 
@@ -155,3 +156,25 @@ def test_traces_once(graph):
 def test_fully_connected_edges_rejects_bad_shapes():
     with pytest.raises(ValueError, match="connectivity"):
         fully_connected_edges(jnp.zeros((3, 4, 5)), jnp.zeros((4, 5, 2)))
+
+
+@pytest.mark.parametrize("one_hot", [True, False], ids=["one_hot", "index"])
+@pytest.mark.parametrize("typed", [True, False], ids=["typed", "weighted"])
+@pytest.mark.parametrize("on_edges", [True, False], ids=["project_on_edges", "project_on_nodes"])
+def test_every_message_path_matches_the_reference(graph, monkeypatch, one_hot, typed, on_edges):
+    """One-hot or index gathers, per-type or all-type messages, either projection side: the
+    same numbers (the choice between them is only about speed)."""
+    monkeypatch.setattr(gnn_lib, "ONE_HOT_MAX_PAIRS", 1 << 30 if one_hot else 0)
+    monkeypatch.setattr(gnn_lib, "_project_on_edges", lambda *args: on_edges)
+    module, params, context, _ = make(2)
+    edges = jax.jit(edges_from_graph)(graph)
+    if not typed:
+        edges = edges.replace(edge_type=None)
+    got = jax.jit(module.apply)(params, graph.node_embedding, graph.node_mask, edges, context)
+    e = jax.tree.map(np.asarray, edges)
+    want = reference_gnn(
+        params, np.asarray(graph.node_embedding, np.float64), np.asarray(graph.node_mask), e.src, e.dst,
+        e.weight, e.feature, e.mask, np.asarray(context, np.float64), 2,
+    )
+    np.testing.assert_allclose(got, want, rtol=2e-4, atol=2e-5)
+

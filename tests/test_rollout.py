@@ -172,3 +172,42 @@ def test_early_exit_is_refused_by_nothing_it_cannot_differentiate():
     grads = jax.jit(jax.grad(lambda p: rollout_lib.imitation_loss(
         rollout_lib.rollout(agent, p, config, sim_params, batch, jax.random.key(3), Mode.SAMPLE))))(params)
     assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree.leaves(grads))
+
+
+# (policy, init seed): sampled rollouts (key 5) in which every episode ends before the last
+# decision (egp seed 1, local seed 0), or jumps walk long routes whose update slots only some
+# episodes need (egp seed 3).
+RECORD_FIELDS = ("logits", "action_mask", "action", "target", "active", "stop", "num_nodes", "route_hops")
+SKIPPABLE = [(PolicyKind.EGP, 1), (PolicyKind.EGP, 3), (PolicyKind.LOCAL, 0)]
+
+
+@pytest.mark.parametrize("policy, seed", SKIPPABLE, ids=["egp_ends_early", "egp_long_routes", "local_ends_early"])
+def test_skipping_slots_no_episode_needs_changes_no_output_or_gradient(policy, seed):
+    """`rollout` skips, batch-wide, the decisions and route updates that no episode needs; a
+    plain vmap of `rollout_episode` (no batch axis) computes every slot."""
+    _, sim_params, agent, _, batch = _setup(policy)
+    params = rollout_lib.init_params(agent, CONFIG, sim_params, jax.tree.map(lambda x: x[0], batch), jax.random.key(seed))
+    params = jax.tree.map(lambda x: 3.0 * x, params)
+    key = jax.random.key(5)
+
+    def loss(p, skip):
+        if skip:
+            out = rollout_lib.rollout(agent, p, CONFIG, sim_params, batch, key, Mode.SAMPLE)
+            return rollout_lib.imitation_loss(out), (out.trajectory.viewpoint, {f: getattr(out, f) for f in RECORD_FIELDS})
+        keys = jax.random.split(key, BATCH)
+        carry, records = jax.vmap(lambda e, k: rollout_lib.rollout_episode(
+            agent, p, CONFIG, sim_params, e, k, Mode.SAMPLE))(batch, keys)
+        logp = rollout_lib.masked_log_softmax(records.logits, records.action_mask)
+        picked = jnp.take_along_axis(logp, records.target[..., None], axis=-1)[..., 0]
+        weight = records.active.astype(jnp.float32)
+        records = {f: getattr(records, f) for f in RECORD_FIELDS}
+        return -jnp.sum(picked * weight) / jnp.maximum(jnp.sum(weight), 1.0), (carry.trajectory.viewpoint, records)
+
+    (fast, (fast_traj, fast_records)), fast_grad = jax.jit(jax.value_and_grad(lambda p: loss(p, True), has_aux=True))(params)
+    (full, (full_traj, full_records)), full_grad = jax.jit(jax.value_and_grad(lambda p: loss(p, False), has_aux=True))(params)
+    active = np.asarray(fast_records["active"])
+    assert (~active).all(0).any() or (seed == 3 and not active.all())  # something to skip
+    np.testing.assert_array_equal(fast_traj, full_traj)
+    np.testing.assert_allclose(fast, full, rtol=1e-5)
+    chex.assert_trees_all_close(fast_records, full_records, rtol=1e-5, atol=1e-5)
+    chex.assert_trees_all_close(fast_grad, full_grad, rtol=1e-4, atol=1e-6)
