@@ -152,10 +152,6 @@ class _Context(NamedTuple):
     episode: EpisodeBatch
     text: jax.Array  # [L, H] instruction encoding
     mode: Mode
-    batch_axis: str | None = None  # the vmap axis of the batch, when rolled out by `rollout`
-
-
-BATCH_AXIS = "episodes"
 
 
 def candidate_inputs(obs: Observation) -> jax.Array:
@@ -200,9 +196,11 @@ def walk_route(ctx: _Context, carry: EpisodeCarry, hops: jax.Array, hop_mask: ja
 
     Moving and updating are two loops so that the (cheap) walk covers every possible hop while
     the (costly) decoder runs at most `num_route_updates` times. Under vmap every step of a scan
-    is computed for every episode, whether or not its route is that long; so a greedy rollout
-    stops its update loop once no episode needs more (`early_exit`), and a batched scan skips
-    the update slots that no episode needs (`ctx.batch_axis`).
+    is computed for every episode, whether or not its route is that long; a greedy rollout stops
+    its update loop once no episode of the batch needs more (`early_exit`). Sampled (training)
+    rollouts scan every slot: skipping the slots no episode needs with a batch-reduced `cond`
+    was measured (issue 6 note): 2x the train step's memory and slower; with remat, within
+    noise of the plain scan (11.2 vs 11.8 s at batch 28).
     """
     graph = carry.graph
 
@@ -250,15 +248,6 @@ def walk_route(ctx: _Context, carry: EpisodeCarry, hops: jax.Array, hop_mask: ja
             return i + 1, update(decoder, jax.tree.map(lambda x: x[i], pending))[0]
 
         _, decoder = jax.lax.while_loop(lambda state: state[0] < num_needed, update_while, (0, carry.decoder))
-    elif ctx.batch_axis is not None:
-        # Under vmap every lane computes every slot. A slot no episode of the batch needs is
-        # skipped as a whole: the predicate is reduced over the batch axis, so it is not batched
-        # and `cond` stays a branch (and stays differentiable, unlike a while-loop).
-        def update_if_needed(decoder: DecoderState, h: _Hop):
-            needed = jax.lax.psum(h.update.astype(jnp.int32), ctx.batch_axis) > 0
-            return jax.lax.cond(needed, lambda d: update(d, h)[0], lambda d: d, decoder), None
-
-        decoder, _ = jax.lax.scan(update_if_needed, carry.decoder, pending)
     else:
         decoder, _ = jax.lax.scan(update, carry.decoder, pending)
     return carry._replace(decoder=decoder.replace(prev_action=final_action))
@@ -336,18 +325,6 @@ def decision_step(ctx: _Context, carry: EpisodeCarry, step: jax.Array) -> tuple[
     return _select(active, new, carry._replace(key=key)), record
 
 
-def _decision_if_needed(ctx: _Context, carry: EpisodeCarry, step: jax.Array) -> tuple[EpisodeCarry, DecisionRecord]:
-    """`decision_step`, skipped as a whole (same result) once every episode of the batch ended."""
-    if ctx.batch_axis is None:
-        return decision_step(ctx, carry, step)
-    running = jax.lax.psum((~carry.sim_state.ended).astype(jnp.int32), ctx.batch_axis) > 0
-
-    def skip(c: EpisodeCarry):  # what decision_step does to an ended episode
-        return c._replace(key=jax.random.split(c.key)[0]), inactive_record(c.graph)
-
-    return jax.lax.cond(running, lambda c: decision_step(ctx, c, step), skip, carry)
-
-
 def inactive_record(graph: PlannerGraph) -> DecisionRecord:
     """What a decision after the episode ended records: no valid action, nothing walked."""
     n = graph.max_nodes
@@ -360,13 +337,9 @@ def inactive_record(graph: PlannerGraph) -> DecisionRecord:
 
 def rollout_episode(
     agent: Agent, params: Params, config: RolloutConfig, sim_params: SimParams,
-    episode: EpisodeBatch, key: jax.Array, mode: Mode, batch_axis: str | None = None,
+    episode: EpisodeBatch, key: jax.Array, mode: Mode,
 ) -> tuple[EpisodeCarry, DecisionRecord]:
-    """Runs one episode (unbatched); returns the final carry and the stacked decision records.
-
-    `batch_axis` names the vmap axis when a batch of episodes is rolled out together (see
-    `rollout`): route-update slots that no episode of the batch needs are then skipped.
-    """
+    """Runs one episode (unbatched); returns the final carry and the stacked decision records."""
     text, h0, c0 = agent.apply({"params": params}, episode.tokens, episode.token_mask, method=Agent.encode)
     feature_size = sim_params.feature_size + simulator.ANGLE_FEATURE_SIZE
     decoder = DecoderState(h=h0, c=c0, prev_action=jnp.zeros((feature_size,), jnp.float32))
@@ -384,9 +357,9 @@ def rollout_episode(
         sim_state=sim_state, decoder=decoder, graph=graph,
         trajectory=trajectory_lib.start(sim_state, config.max_trajectory_len), dtw_row=dtw_row, key=key,
     )
-    ctx = _Context(agent, params, config, sim_params, episode, text, mode, batch_axis)
+    ctx = _Context(agent, params, config, sim_params, episode, text, mode)
     if not _exits_early(ctx):
-        return jax.lax.scan(lambda c, t: _decision_if_needed(ctx, c, t), carry, jnp.arange(config.max_decisions))
+        return jax.lax.scan(lambda c, t: decision_step(ctx, c, t), carry, jnp.arange(config.max_decisions))
 
     # Decisions after the end would record `inactive_record`s of the final graph: fill the
     # buffer with those afterwards, and loop only while the episode (under vmap: any) runs.
@@ -421,8 +394,7 @@ def rollout(
     """
     keys = jax.random.split(key, batch.scan.shape[0])
     carry, records = jax.vmap(
-        lambda e, k: rollout_episode(agent, params, config, sim_params, e, k, mode, BATCH_AXIS),
-        axis_name=BATCH_AXIS,
+        lambda e, k: rollout_episode(agent, params, config, sim_params, e, k, mode)
     )(batch, keys)
     return RolloutOutput(
         trajectory=carry.trajectory, logits=records.logits, action_mask=records.action_mask,
