@@ -101,6 +101,7 @@ def test_flop_count_multiplies_scan_bodies():
 def test_quick_bench_runs_end_to_end(shared_data, tmp_path):
     out = tmp_path / "bench"
     assert bench_run.main(["--out", str(out), "--quick", "--data", str(shared_data)]) == 0
+    assert bench_run._WATCHDOG is None  # its watch ended: it must not kill the caller later
     results = json.loads((out / "results.json").read_text())
     assert set(bench_run.RESULT_KEYS) <= set(results)
     assert (out / "scaling.png").stat().st_size > 0

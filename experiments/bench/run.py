@@ -140,14 +140,18 @@ class Watchdog:
     def __init__(self, timeout_s: float, restart_argv: list[str] | None, attempt: int):
         self.timeout_s, self.last = timeout_s, time.monotonic()
         self.restart_argv, self.attempt = restart_argv, attempt
+        self._stopped = threading.Event()
         threading.Thread(target=self._watch, daemon=True).start()
 
     def tick(self) -> None:
         self.last = time.monotonic()
 
+    def stop(self) -> None:
+        """Ends the watch (when `main` returns: a caller such as a test suite runs on)."""
+        self._stopped.set()
+
     def _watch(self) -> None:
-        while True:
-            time.sleep(min(10.0, self.timeout_s / 4))
+        while not self._stopped.wait(min(10.0, self.timeout_s / 4)):
             if time.monotonic() - self.last > self.timeout_s:
                 print(f"experiments/bench/run.py: no progress for {self.timeout_s:.0f} s (an XLA CPU hang?), "
                       f"attempt {self.attempt} of {MAX_ATTEMPTS}", file=sys.stderr, flush=True)
@@ -974,7 +978,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     _WATCHDOG = Watchdog(args.hang_timeout, restart, args.attempt)
     settings = quick_settings() if args.quick else full_settings()
     sections = tuple(s for s in args.sections.split(",") if s)
-    results = run(settings, pathlib.Path(args.out), pathlib.Path(args.data), sections, resume=args.resume)
+    try:
+        results = run(settings, pathlib.Path(args.out), pathlib.Path(args.data), sections, resume=args.resume)
+    finally:
+        _WATCHDOG.stop()
+        _WATCHDOG = None
     print(format_table(results) if {"rollout", "train", "scaling"} <= set(sections) else json.dumps(results, indent=1))
     return 0
 
