@@ -4,9 +4,12 @@ Every error names the file (or source) and the problem, so a user can fix the in
 """
 from __future__ import annotations
 
+import enum
 import json
 import pathlib
-from typing import Any
+from typing import Any, TypeVar
+
+E = TypeVar("E", bound=enum.Enum)
 
 
 class DataError(ValueError):
@@ -34,3 +37,11 @@ def read_json(path: str | pathlib.Path, what: str, error: type[DataError] = Data
         return json.loads(text)
     except json.JSONDecodeError as err:
         raise error(f"{path}: malformed JSON: {err}") from err
+
+
+def parse_enum(cls: type[E], name: str, what: str) -> E:
+    """The member of `cls` whose value is `name`; a ValueError listing the valid values else."""
+    try:
+        return cls(name)
+    except ValueError:
+        raise ValueError(f"unknown {what} {name!r}; valid: {[m.value for m in cls]}") from None

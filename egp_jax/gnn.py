@@ -89,7 +89,7 @@ def edges_from_graph(graph: PlannerGraph) -> EdgeList:
         weight=jnp.where(mask[:, None], weight, 0.0),
         feature=jnp.where(mask[:, None], graph.edge_feature, 0.0),
         mask=mask,
-        edge_type=jnp.clip(graph.edge_type, 0, NUM_EDGE_TYPES - 1).astype(jnp.int32),
+        edge_type=graph.edge_type.astype(jnp.int32),
     )
 
 
@@ -270,17 +270,18 @@ class GNN(nn.Module):
             aggregator = nn.GRUCell(d, recurrent_kernel_init=TORCH_RNN_INIT, name="aggregator", **dense)
             of_m, of_mt = slice(0, num_types), slice(num_types, 2 * num_types)  # M types, Mᵀ types
             typed = edges.edge_type is not None
-            edge_type = jnp.clip(edges.edge_type, 0, num_types - 1) if typed else None
             # Typed edges carry one message function each: select it before the nonlinearity
             # (exact: one weight is 1, the others 0), so activations are [E, d], not [E, F, d].
-            select = (lambda x: jnp.einsum("ef,efd->ed", weight, x)) if typed else (lambda x: x)
+            if typed:
+                edge_type = jnp.clip(edges.edge_type, 0, num_types - 1)
+                select = lambda x: jnp.einsum("ef,efd->ed", weight, x)  # noqa: E731
+                take = lambda x, end: incidence.gather_typed(x, end, edge_type)  # noqa: E731
+            else:
+                select, take = (lambda x: x), incidence.gather
             edge_at_dst, edge_at_src = select(edge_term[:, of_m]), select(edge_term[:, of_mt])
 
             def deliver(pre_activation, end):  # [E, (F,) d] -> [N, d] summed at the receivers
-                if typed:
-                    message = act(pre_activation)
-                else:
-                    message = jnp.einsum("ef,efd->ed", weight, act(pre_activation))
+                message = act(pre_activation) if typed else jnp.einsum("ef,efd->ed", weight, act(pre_activation))
                 message = jnp.where(edges.mask[:, None], message, 0.0)
                 return incidence.scatter_sum(message, end)
 
@@ -290,18 +291,10 @@ class GNN(nn.Module):
                     h_src, h_dst = incidence.gather(h, "src"), incidence.gather(h, "dst")  # [E, d]
                     at_dst = select(receiver(h_dst, of_m) + sender(h_src, of_m))
                     at_src = select(receiver(h_src, of_mt) + sender(h_dst, of_mt))
-                elif typed:
-                    as_receiver, as_sender = receiver(h), sender(h)  # [N, 2F, d]
-                    at_dst = (incidence.gather_typed(as_receiver[:, of_m], "dst", edge_type)
-                              + incidence.gather_typed(as_sender[:, of_m], "src", edge_type))
-                    at_src = (incidence.gather_typed(as_receiver[:, of_mt], "src", edge_type)
-                              + incidence.gather_typed(as_sender[:, of_mt], "dst", edge_type))
                 else:
                     as_receiver, as_sender = receiver(h), sender(h)  # [N, 2F, d]
-                    at_dst = (incidence.gather(as_receiver[:, of_m], "dst")
-                              + incidence.gather(as_sender[:, of_m], "src"))
-                    at_src = (incidence.gather(as_receiver[:, of_mt], "src")
-                              + incidence.gather(as_sender[:, of_mt], "dst"))
+                    at_dst = take(as_receiver[:, of_m], "dst") + take(as_sender[:, of_m], "src")
+                    at_src = take(as_receiver[:, of_mt], "src") + take(as_sender[:, of_mt], "dst")
                 at_dst, at_src = at_dst + edge_at_dst, at_src + edge_at_src
                 h, _ = aggregator(h, deliver(at_dst, "dst") + deliver(at_src, "src"))
         out = nn.Dense(self.out_dim, use_bias=self.out_bias, name="output", **dense)(h)

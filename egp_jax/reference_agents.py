@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from egp_jax import simulator, trajectory as trajectory_lib
+from egp_jax.errors import parse_enum
 from egp_jax.episodes import EpisodeBatch
 from egp_jax.simulator import Observation, SimState
 from egp_jax.world import SimParams
@@ -27,10 +28,7 @@ class ReferenceAgent(enum.Enum):
 
     @classmethod
     def parse(cls, name: str) -> "ReferenceAgent":
-        try:
-            return cls(name)
-        except ValueError:
-            raise ValueError(f"unknown agent {name!r}; valid: {[a.value for a in cls]}") from None
+        return parse_enum(cls, name, "agent")
 
 
 class _Carry(NamedTuple):

@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from egp_jax.errors import parse_enum
+
 SUCCESS_DISTANCE = 3.0  # metres, the R2R success threshold (also nDTW's normaliser)
 _BIG = 1.0e9  # finite "infinity" for DTW cells, so no inf - inf or inf * 0 ever appears
 
@@ -35,10 +37,7 @@ class Supervision(enum.Enum):
 
     @classmethod
     def parse(cls, name: str) -> "Supervision":
-        try:
-            return cls(name)
-        except ValueError:
-            raise ValueError(f"unknown supervision {name!r}; valid: {[s.value for s in cls]}") from None
+        return parse_enum(cls, name, "supervision")
 
 
 @struct.dataclass

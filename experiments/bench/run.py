@@ -122,8 +122,8 @@ def quick_settings() -> BenchSettings:
     tiny = configs.get("tiny")
     cfg = dataclasses.replace(tiny, rollout=dataclasses.replace(tiny.rollout, max_decisions=3))
     return BenchSettings(
-        name="quick", config=cfg, feature_size=16, rollout_batches=(2,), rollout_min_episodes=2, train_batch=2, iteration_batch=2,
-        breakdown_batch=2, breakdown_decisions=2, scaling_sizes=(16,), scaling_batch=2, matmul_size=128,
+        name="quick", config=cfg, feature_size=16, rollout_batches=(2,), rollout_min_episodes=2, train_batch=2,
+        iteration_batch=2, breakdown_batch=2, breakdown_decisions=2, scaling_sizes=(16,), scaling_batch=2, matmul_size=128,
         min_reps=1, max_reps=1, budget_s=0.0, measure_forward=False,
         breakdown_pieces=("observe", "decoder step", "planner"),
     )
@@ -417,6 +417,12 @@ def _agreement(ref, host) -> dict[str, float]:
             "max_logit_diff": float(diff.max()) if diff.size else 0.0}
 
 
+def _worst_agreement(agreements: list[dict[str, float]]) -> dict[str, float]:
+    """The least agreement over several batches: the lowest fractions, the largest difference."""
+    return {k: max(a[k] for a in agreements) if k == "max_logit_diff" else min(a[k] for a in agreements)
+            for k in agreements[0]}
+
+
 def work_statistics(out, config) -> dict[str, float]:
     """How much of what the scanned rollout computes the episodes needed.
 
@@ -475,8 +481,6 @@ def measure_rollout(bench: Bench) -> dict[str, Any]:
                     "host": lambda: [host(bench.params, b) for b in batches]}, bench.settings)
         flops = count_flops(jitted_scan, bench.params, sp, batches[0], key)
         episodes = size * len(batches)
-        agreement = [_agreement(r, h) for r, h in zip(refs, firsts)]
-        agreement_scan = [_agreement(r, jax.tree.map(np.asarray, s)) for r, s in zip(refs, scans)]
         work = [work_statistics(r, cfg.rollout) for r in refs]
         out[str(size)] = {
             "batch": size, "num_batches": len(batches), "episodes": episodes,
@@ -490,10 +494,8 @@ def measure_rollout(bench: Bench) -> dict[str, Any]:
             "memory": memory_bytes(compiled),
             "flops_scan": flops, "xla_cost_scan": xla_cost(compiled_scan),
             "flops_per_s_scan": flops["total"] * len(batches) / t["jit_scan"]["median_s"],
-            "agreement": {k: min(a[k] for a in agreement) if k != "max_logit_diff" else max(a[k] for a in agreement)
-                          for k in agreement[0]},
-            "agreement_scan": {k: min(a[k] for a in agreement_scan) if k != "max_logit_diff"
-                               else max(a[k] for a in agreement_scan) for k in agreement_scan[0]},
+            "agreement": _worst_agreement([_agreement(r, h) for r, h in zip(refs, firsts)]),
+            "agreement_scan": _worst_agreement([_agreement(r, s) for r, s in zip(refs, scans)]),
             "work": {k: float(np.mean([w[k] for w in work])) for k in work[0]},
         }
     return out
