@@ -186,7 +186,9 @@ class _Hop(NamedTuple):
     update: jax.Array  # [] bool an intermediate hop whose observation updates the decoder
 
 
-def walk_route(ctx: _Context, carry: EpisodeCarry, hops: jax.Array, hop_mask: jax.Array) -> EpisodeCarry:
+def walk_route(
+    ctx: _Context, carry: EpisodeCarry, hops: jax.Array, hop_mask: jax.Array, step: jax.Array | None = None
+) -> EpisodeCarry:
     """Walks node slots `hops` (masked) hop by hop in the simulator.
 
     Every hop is a simulator step and is recorded in the trajectory. Then the decoder takes one
@@ -200,7 +202,13 @@ def walk_route(ctx: _Context, carry: EpisodeCarry, hops: jax.Array, hop_mask: ja
     its update loop once no episode of the batch needs more (`early_exit`). Sampled (training)
     rollouts scan every slot: skipping the slots no episode needs with a batch-reduced `cond`
     was measured (issue 6 note): 2x the train step's memory and slower; with remat, within
-    noise of the plain scan (11.2 vs 11.8 s at batch 28).
+    noise of the plain scan (11.2 vs 11.8 s at batch 28). Bounding the update slots by what
+    decision t allows (t intermediate nodes at most; none after the last decision) with a
+    checkpointed `lax.cond` on the unbatched scan counter was exact but only 1.05x faster at
+    batch 28 (a bare `cond` stacks the decoder kernels as per-slot residuals: 3.1 -> 8.4 GiB).
+
+    `step` (the decision's index, or None): with early exit, the last decision's jump updates
+    nothing, since the decoder state after it feeds no output.
     """
     graph = carry.graph
 
@@ -241,7 +249,9 @@ def walk_route(ctx: _Context, carry: EpisodeCarry, hops: jax.Array, hop_mask: ja
     pending = _Hop(observations, features[index], use)
     if _exits_early(ctx):
         # `use` is a prefix: stop after the last needed update (under vmap, the batch's last).
-        num_needed = jnp.sum(use.astype(jnp.int32))
+        # After the last decision's jump the decoder state feeds no output: no update at all.
+        last = step is not None and step == ctx.config.max_decisions - 1
+        num_needed = jnp.where(last, 0, jnp.sum(use.astype(jnp.int32)))
 
         def update_while(state):
             i, decoder = state
@@ -310,7 +320,7 @@ def decision_step(ctx: _Context, carry: EpisodeCarry, step: jax.Array) -> tuple[
     moved = carry._replace(decoder=decoder, graph=graph, key=key)
     # A finished episode walks nothing (its result is discarded below): under vmap, its route
     # would otherwise lengthen the batch's early-exit loops.
-    walked = walk_route(ctx, moved, routes[action], route_masks[action] & (action != current) & active)
+    walked = walk_route(ctx, moved, routes[action], route_masks[action] & (action != current) & active, step)
     stopped = moved._replace(sim_state=simulator.end(sim_state))
     new = _select(stop, stopped, walked)
     # The decision budget is spent: the episode ends where it stands.
@@ -335,12 +345,11 @@ def inactive_record(graph: PlannerGraph) -> DecisionRecord:
     )
 
 
-def rollout_episode(
-    agent: Agent, params: Params, config: RolloutConfig, sim_params: SimParams,
-    episode: EpisodeBatch, key: jax.Array, mode: Mode,
-) -> tuple[EpisodeCarry, DecisionRecord]:
-    """Runs one episode (unbatched); returns the final carry and the stacked decision records."""
-    text, h0, c0 = agent.apply({"params": params}, episode.tokens, episode.token_mask, method=Agent.encode)
+def start_episode(
+    agent: Agent, config: RolloutConfig, sim_params: SimParams, episode: EpisodeBatch,
+    h0: jax.Array, c0: jax.Array, key: jax.Array,
+) -> EpisodeCarry:
+    """The carry of one episode before its first decision (unbatched), given its encoding."""
     feature_size = sim_params.feature_size + simulator.ANGLE_FEATURE_SIZE
     decoder = DecoderState(h=h0, c=c0, prev_action=jnp.zeros((feature_size,), jnp.float32))
     sim_state = simulator.reset(sim_params, episode)
@@ -353,10 +362,27 @@ def rollout_episode(
         supervision.dtw_init(episode.path.shape[0]),
         sim_params.distances[episode.scan, episode.start, episode.path], episode.path_mask,
     )
-    carry = EpisodeCarry(
+    return EpisodeCarry(
         sim_state=sim_state, decoder=decoder, graph=graph,
         trajectory=trajectory_lib.start(sim_state, config.max_trajectory_len), dtw_row=dtw_row, key=key,
     )
+
+
+def _fill_after_end(records: DecisionRecord, num_steps: jax.Array, graph: PlannerGraph) -> DecisionRecord:
+    """Records [T, ...] of one episode with every decision from `num_steps` on replaced by the
+    `inactive_record` of its final graph."""
+    after = inactive_record(graph)
+    ran = jnp.arange(records.active.shape[0]) < num_steps
+    return jax.tree.map(lambda r, a: jnp.where(ran.reshape((-1,) + (1,) * a.ndim), r, a[None]), records, after)
+
+
+def rollout_episode(
+    agent: Agent, params: Params, config: RolloutConfig, sim_params: SimParams,
+    episode: EpisodeBatch, key: jax.Array, mode: Mode,
+) -> tuple[EpisodeCarry, DecisionRecord]:
+    """Runs one episode (unbatched); returns the final carry and the stacked decision records."""
+    text, h0, c0 = agent.apply({"params": params}, episode.tokens, episode.token_mask, method=Agent.encode)
+    carry = start_episode(agent, config, sim_params, episode, h0, c0, key)
     ctx = _Context(agent, params, config, sim_params, episode, text, mode)
     if not _exits_early(ctx):
         return jax.lax.scan(lambda c, t: decision_step(ctx, c, t), carry, jnp.arange(config.max_decisions))
@@ -374,12 +400,7 @@ def rollout_episode(
     num_steps, carry, records = jax.lax.while_loop(
         lambda state: (state[0] < config.max_decisions) & ~state[1].sim_state.ended, body, (0, carry, empty)
     )
-    after = inactive_record(carry.graph)
-    ran = jnp.arange(config.max_decisions) < num_steps
-    records = jax.tree.map(
-        lambda r, a: jnp.where(ran.reshape((-1,) + (1,) * a.ndim), r, a[None]), records, after
-    )
-    return carry, records
+    return carry, _fill_after_end(records, num_steps, carry.graph)
 
 
 def rollout(
@@ -396,6 +417,10 @@ def rollout(
     carry, records = jax.vmap(
         lambda e, k: rollout_episode(agent, params, config, sim_params, e, k, mode)
     )(batch, keys)
+    return _output(carry, records)
+
+
+def _output(carry: EpisodeCarry, records: DecisionRecord) -> RolloutOutput:
     return RolloutOutput(
         trajectory=carry.trajectory, logits=records.logits, action_mask=records.action_mask,
         action=records.action, target=records.target, active=records.active, stop=records.stop,
@@ -403,6 +428,103 @@ def rollout(
         graph_overflow=carry.graph.overflow, num_dropped=carry.graph.num_dropped,
         stopped=jnp.any(records.stop, axis=1), num_invalid_steps=carry.sim_state.num_invalid_steps,
     )
+
+
+class _Stream(NamedTuple):
+    """The state of `rollout_stream`'s loop: W slots, P episodes."""
+
+    carry: EpisodeCarry  # [W] the slots' running episodes
+    episode: jax.Array  # [W] int32 index of each slot's episode
+    step: jax.Array  # [W] int32 its next decision
+    live: jax.Array  # [W] bool the slot holds an unfinished episode
+    next_episode: jax.Array  # [] int32 the first episode not started yet
+    records: DecisionRecord  # [P, T] per episode and decision
+    final: EpisodeCarry  # [P] each episode's carry when it ended (without its key)
+    num_steps: jax.Array  # [P] int32 decisions each episode ran
+
+
+def rollout_stream(
+    agent: Agent, params: Params, config: RolloutConfig, sim_params: SimParams,
+    batch: EpisodeBatch, key: jax.Array, num_slots: int,
+) -> RolloutOutput:
+    """A greedy rollout of P episodes through `num_slots` slots (continuous batching).
+
+    `rollout` runs a batch until its longest episode ends, so under vmap every episode costs
+    the batch's worst number of decisions (on R2R with an untrained agent, 10 where the mean is
+    about 5). Here W = `num_slots` episodes run at a time; as soon as one ends, its slot starts
+    the next episode of the batch, so slots stay busy until the last episodes. The outputs equal
+    `rollout(..., Mode.ARGMAX)` on the same batch and key, episode by episode (tested). Jittable
+    with `agent`, `config` and `num_slots` static.
+
+    Args:
+      batch: P episodes (leading [P] axis).
+      num_slots: W, episodes run at a time (clipped to P).
+
+    Returns:
+      The RolloutOutput of the P episodes.
+    """
+    num_episodes = batch.scan.shape[0]
+    width = max(1, min(num_slots, num_episodes))
+    t_max = config.max_decisions
+    keys = jax.random.split(key, num_episodes)  # as `rollout`: one key per episode
+    text, h0, c0 = jax.vmap(
+        lambda tokens, mask: agent.apply({"params": params}, tokens, mask, method=Agent.encode)
+    )(batch.tokens, batch.token_mask)
+
+    def take(tree, index):
+        return jax.tree.map(lambda x: x[index], tree)
+
+    def start(index):  # [W] episode indices (in range) -> their first carries
+        return jax.vmap(lambda e, h, c, k: start_episode(agent, config, sim_params, e, h, c, k))(
+            take(batch, index), h0[index], c0[index], keys[index])
+
+    def decide(carry, step, episode, episode_text):
+        ctx = _Context(agent, params, config, sim_params, episode, episode_text, Mode.ARGMAX)
+        return decision_step(ctx, carry, step)
+
+    def tick(state: _Stream) -> _Stream:
+        carry, record = jax.vmap(decide)(state.carry, state.step, take(batch, state.episode), text[state.episode])
+        row = jnp.where(state.live, state.episode, num_episodes)  # idle slots write nowhere
+        records = jax.tree.map(lambda buf, r: buf.at[row, state.step].set(r, mode="drop"), state.records, record)
+        step = state.step + 1
+        done = state.live & (carry.sim_state.ended | (step >= t_max))
+        out_row = jnp.where(done, state.episode, num_episodes)
+        final = jax.tree.map(lambda buf, x: buf.at[out_row].set(x, mode="drop"), state.final, _unkeyed(carry))
+        num_steps = state.num_steps.at[out_row].set(step, mode="drop")
+        # Done slots take the next episodes in order.
+        new_index = state.next_episode + jnp.cumsum(done.astype(jnp.int32)) - 1
+        refill = done & (new_index < num_episodes)
+        new_index = jnp.where(refill, new_index, state.episode)
+        fresh = start(jnp.minimum(new_index, num_episodes - 1))
+        return _Stream(
+            carry=_select_rows(refill, fresh, carry), episode=new_index, step=jnp.where(refill, 0, step),
+            live=jnp.where(done, refill, state.live),
+            next_episode=jnp.minimum(state.next_episode + jnp.sum(done.astype(jnp.int32)), num_episodes),
+            records=records, final=final, num_steps=num_steps,
+        )
+
+    first = jnp.arange(width, dtype=jnp.int32)
+    carry = start(first)
+    empty_record = inactive_record(take(carry.graph, 0))
+    state = _Stream(
+        carry=carry, episode=first, step=jnp.zeros((width,), jnp.int32), live=jnp.ones((width,), bool),
+        next_episode=jnp.int32(width),
+        records=jax.tree.map(lambda x: jnp.zeros((num_episodes, t_max, *x.shape), x.dtype), empty_record),
+        final=jax.tree.map(lambda x: jnp.zeros((num_episodes, *x.shape[1:]), x.dtype), _unkeyed(carry)),
+        num_steps=jnp.zeros((num_episodes,), jnp.int32),
+    )
+    state = jax.lax.while_loop(lambda s: jnp.any(s.live), tick, state)
+    records = jax.vmap(_fill_after_end)(state.records, state.num_steps, state.final.graph)
+    return _output(state.final, records)
+
+
+def _unkeyed(carry: EpisodeCarry) -> EpisodeCarry:
+    return carry._replace(key=None)
+
+
+def _select_rows(pred: jax.Array, on_true, on_false):
+    """Per-row `_select` of batched trees: pred [W] picks rows of on_true over on_false."""
+    return jax.tree.map(lambda a, b: jnp.where(pred.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), on_true, on_false)
 
 
 def imitation_loss(output: RolloutOutput) -> jax.Array:

@@ -172,3 +172,26 @@ def test_early_exit_is_refused_by_nothing_it_cannot_differentiate():
     grads = jax.jit(jax.grad(lambda p: rollout_lib.imitation_loss(
         rollout_lib.rollout(agent, p, config, sim_params, batch, jax.random.key(3), Mode.SAMPLE))))(params)
     assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree.leaves(grads))
+
+
+@pytest.mark.parametrize("policy", [PolicyKind.EGP, PolicyKind.LOCAL], ids=["egp", "local"])
+def test_streamed_rollout_equals_the_batched_one(policy):
+    """Continuous batching through fewer slots than episodes changes no output of any episode."""
+    _, sim_params, agent, _, batch = _setup(policy)
+    seed = {PolicyKind.EGP: 3, PolicyKind.LOCAL: 2}[policy]  # episodes of different lengths
+    params = rollout_lib.init_params(agent, CONFIG, sim_params, jax.tree.map(lambda x: x[0], batch), jax.random.key(seed))
+    params = jax.tree.map(lambda x: 3.0 * x, params)
+    key = jax.random.key(7)
+    full = jax.device_get(jax.jit(
+        lambda p: rollout_lib.rollout(agent, p, CONFIG, sim_params, batch, key, Mode.ARGMAX))(params))
+    lengths = full.active.sum(1)
+    assert lengths.min() < lengths.max(), "equal lengths: no slot would be refilled out of order"
+    for slots in (1, 2, 4, BATCH + 3):
+        streamed = jax.device_get(jax.jit(
+            lambda p: rollout_lib.rollout_stream(agent, p, CONFIG, sim_params, batch, key, slots))(params))
+        for path, a in jax.tree_util.tree_leaves_with_path(streamed):
+            b = full
+            for k in path:
+                b = getattr(b, k.name)
+            # Other batch shapes round differently (logits of size ~10 agree to ~4e-5).
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4, err_msg=f"{slots} slots: {jax.tree_util.keystr(path)}")
