@@ -200,12 +200,26 @@ def run_reference_agent(
     return result.summary
 
 
+# Greedy model evaluation streams each batch through this many times fewer slots
+# (`rollout.rollout_stream`): a slot starts the batch's next episode as soon as its own ends.
+EPISODES_PER_SLOT = 4
+
+
+def stream_slots(batch_size: int, mesh: jax.sharding.Mesh | None) -> int | None:
+    """Slots for streaming a model's evaluation batches; None (the batched rollout) with a mesh,
+    whose devices each take a fixed shard of the batch."""
+    return None if mesh is not None else max(1, batch_size // EPISODES_PER_SLOT)
+
+
 @functools.lru_cache(maxsize=None)
-def _model_rollout(agent: Agent, rollout_config: RolloutConfig):
-    """One function object per (agent, rollout config), so that jit caches hit across calls."""
+def _model_rollout(agent: Agent, rollout_config: RolloutConfig, num_slots: int | None):
+    """One function object per (agent, rollout config, slots), so that jit caches hit across calls."""
 
     def fn(params: Any, sim_params: SimParams, batch: EpisodeBatch, key: jax.Array):
-        out = rollout.rollout(agent, params, rollout_config, sim_params, batch, key, Mode.ARGMAX)
+        if num_slots is None:
+            out = rollout.rollout(agent, params, rollout_config, sim_params, batch, key, Mode.ARGMAX)
+        else:
+            out = rollout.rollout_stream(agent, params, rollout_config, sim_params, batch, key, num_slots)
         stats = {
             "graph_overflow": out.graph_overflow,
             "stopped": out.stopped,
@@ -218,13 +232,15 @@ def _model_rollout(agent: Agent, rollout_config: RolloutConfig):
     return fn
 
 
-def model_rollout_fn(agent: Agent, rollout_config: RolloutConfig, params: Any) -> RolloutFn:
+def model_rollout_fn(agent: Agent, rollout_config: RolloutConfig, params: Any, num_slots: int | None = None) -> RolloutFn:
     """A trained agent's greedy (`Mode.ARGMAX`) rollout as a `RolloutFn` for `evaluate_split`.
 
     Its statistics: `graph_overflow` and `stopped` (counted), `invalid_steps`, `decisions` and
-    `graph_nodes` (averaged) per episode. `params` are traced, not compiled in.
+    `graph_nodes` (averaged) per episode. `params` are traced, not compiled in. With
+    `num_slots`, each batch is streamed through that many slots (`rollout.rollout_stream`: the
+    same results, less work when episodes end at different decisions; see `stream_slots`).
     """
-    return jax.tree_util.Partial(_model_rollout(agent, rollout_config), params)
+    return jax.tree_util.Partial(_model_rollout(agent, rollout_config, num_slots), params)
 
 
 def evaluate_run(
@@ -258,7 +274,7 @@ def evaluate_run(
         splits = [splits]
     run = train.load_run(run_dir, list(splits), checkpoint=checkpoint, devices=devices)
     cfg = run.config
-    fn = model_rollout_fn(run.agent, cfg.rollout, run.train_state.params)
+    fn = model_rollout_fn(run.agent, cfg.rollout, run.train_state.params, stream_slots(cfg.eval_batch_size, run.mesh))
     key = jax.random.fold_in(jax.random.key(cfg.seed), 1)
     out = pathlib.Path(out_dir) if out_dir is not None else run_dir / "eval"
     summaries = {}

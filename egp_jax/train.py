@@ -396,7 +396,8 @@ class _Window:
 
 
 def _evaluate(agent, cfg, train_state, dataset, mesh, key) -> dict[str, evaluate.SplitResult]:
-    fn = evaluate.model_rollout_fn(agent, cfg.rollout, train_state.params)
+    fn = evaluate.model_rollout_fn(
+        agent, cfg.rollout, train_state.params, evaluate.stream_slots(cfg.eval_batch_size, mesh))
     return {
         split: evaluate.evaluate_split(
             fn, dataset, split, batch_size=cfg.eval_batch_size, key=key,

@@ -147,3 +147,22 @@ def test_cli_eval(run_dir, tmp_path, capsys):
     assert "val_unseen" in capsys.readouterr().out
     assert (tmp_path / "tiny_step0_val_unseen_submission.json").is_file()
     assert cli.main(["eval", "--run", str(tmp_path / "nowhere")]) == 2
+
+
+def test_streamed_model_evaluation_equals_the_batched_one(run_dir):
+    """`evaluate_run` streams each batch through a quarter as many slots; the metrics and the
+    submission are those of the batched rollout."""
+    run = train.load_run(run_dir, ["val_unseen"], checkpoint="latest")
+    params = run.train_state.params
+
+    def result(num_slots):
+        fn = evaluate.model_rollout_fn(run.agent, run.config.rollout, params, num_slots)
+        return evaluate.evaluate_split(fn, run.dataset, "val_unseen", batch_size=8, key=jax.random.key(0),
+                                       progress=False)
+
+    batched, streamed = result(None), result(evaluate.stream_slots(8, None))
+    assert evaluate.stream_slots(8, None) == 2 and evaluate.stream_slots(8, parallel.make_mesh(1)) is None
+    assert streamed.submission == batched.submission
+    assert batched.per_episode["decisions"].min() < batched.per_episode["decisions"].max()
+    for name, value in batched.summary.items():
+        assert streamed.summary[name] == pytest.approx(value, abs=1e-6), name

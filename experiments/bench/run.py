@@ -29,6 +29,7 @@ import argparse
 import dataclasses
 import datetime
 import faulthandler
+import functools
 import json
 import math
 import os
@@ -80,6 +81,8 @@ class BenchSettings:
       split: the episodes rolled out (real R2R graphs).
       rollout_batches: batch sizes of the throughput comparison.
       rollout_min_episodes: smaller batch sizes run several batches of different episodes.
+      rollout_min_batches: batches of different episodes per batch size, at least (the
+        streamed rollout runs them all through one batch's worth of slots).
       train_batch: batch of the train-step measurement.
       iteration_batch: batch of the full-training-iteration measurement (the original's 28).
       breakdown_batch: batch at which the pieces of a decision are timed.
@@ -99,6 +102,7 @@ class BenchSettings:
     split: str = "val_unseen"
     rollout_batches: tuple[int, ...] = (1, 16, 64)
     rollout_min_episodes: int = 8
+    rollout_min_batches: int = 3
     train_batch: int = 64
     iteration_batch: int = 28
     breakdown_batch: int = 16
@@ -122,7 +126,8 @@ def quick_settings() -> BenchSettings:
     tiny = configs.get("tiny")
     cfg = dataclasses.replace(tiny, rollout=dataclasses.replace(tiny.rollout, max_decisions=3))
     return BenchSettings(
-        name="quick", config=cfg, feature_size=16, rollout_batches=(2,), rollout_min_episodes=2, train_batch=2,
+        name="quick", config=cfg, feature_size=16, rollout_batches=(2,), rollout_min_episodes=2, rollout_min_batches=2,
+        train_batch=2,
         iteration_batch=2, breakdown_batch=2, breakdown_decisions=2, scaling_sizes=(16,), scaling_batch=2, matmul_size=128,
         min_reps=1, max_reps=1, budget_s=0.0, measure_forward=False,
         breakdown_pieces=("observe", "decoder step", "planner"),
@@ -446,14 +451,21 @@ def work_statistics(out, config) -> dict[str, float]:
     }
 
 
+def rollout_stream_fn(agent, config, num_slots, params, sim_params, batch, key):
+    """The greedy evaluation as `make eval` runs it: the batch streamed through `num_slots` slots."""
+    return rollout_lib.rollout_stream(agent, params, config, sim_params, batch, key, num_slots)
+
+
 def measure_rollout(bench: Bench) -> dict[str, Any]:
     """Jitted evaluation rollout against the host loop, per batch size.
 
-    The jitted rollout is timed twice: as used (`early_exit`: while-loops stop once no episode
-    needs another decision or route update) and scanning every slot (`early_exit=False`), whose
-    FLOPs are exact and give the roofline. Below `rollout_min_episodes`, several batches of
-    different episodes are run one after another so that one short episode does not decide the
-    comparison.
+    Each batch size B runs K = max(`rollout_min_batches`, ceil(`rollout_min_episodes` / B))
+    batches of different episodes. The jitted rollout is timed three ways: batch after batch
+    (`early_exit`: while-loops stop once no episode of the batch needs another decision or route
+    update), batch after batch scanning every slot (`early_exit=False`, whose FLOPs are exact and
+    give the roofline), and all K * B episodes streamed through B slots (`rollout_stream`, as
+    `make eval` runs it: a slot starts the next episode as soon as its own ends). The host loop
+    runs the K batches one after another, as the original code does.
     """
     cfg, agent, sp = bench.cfg, bench.agent, bench.dataset.sim_params
     key = jax.random.key(1)
@@ -466,19 +478,29 @@ def measure_rollout(bench: Bench) -> dict[str, Any]:
     def jitted_scan(params, sim_params, batch, key):
         return rollout_lib.rollout(agent, params, scan_config, sim_params, batch, key, Mode.ARGMAX)
 
+    def split_stream(streamed, num_batches):  # [K * B] episodes -> K outputs of [B], as the batches
+        return [jax.tree.map(lambda x: x.reshape(num_batches, -1, *x.shape[1:])[k], streamed) for k in range(num_batches)]
+
     out = {}
-    for size in bench.settings.rollout_batches:
-        batches = [bench.batch(size, seed=i) for i in range(max(1, -(-bench.settings.rollout_min_episodes // size)))]
+    s = bench.settings
+    for size in s.rollout_batches:
+        num_batches = max(s.rollout_min_batches, -(-s.rollout_min_episodes // size))
+        batches = [bench.batch(size, seed=i) for i in range(num_batches)]
+        everything = jax.tree.map(lambda *x: np.concatenate(x), *batches)
+        streamed = functools.partial(rollout_stream_fn, agent, cfg.rollout, size)
         compiled, compile_time = compile_timed(jitted, bench.params, sp, batches[0], key)
         compiled_scan, scan_compile = compile_timed(jitted_scan, bench.params, sp, batches[0], key)
+        compiled_stream, stream_compile = compile_timed(streamed, bench.params, sp, everything, key)
         refs = [jax.device_get(compiled(bench.params, sp, b, key)) for b in batches]
         scans = [jax.device_get(compiled_scan(bench.params, sp, b, key)) for b in batches]
+        streams = split_stream(jax.device_get(compiled_stream(bench.params, sp, everything, key)), num_batches)
         t0 = time.perf_counter()
         firsts = [host(bench.params, b) for b in batches]
         host_first = time.perf_counter() - t0
         t = repeat({"jit": lambda: [compiled(bench.params, sp, b, key) for b in batches],
                     "jit_scan": lambda: [compiled_scan(bench.params, sp, b, key) for b in batches],
-                    "host": lambda: [host(bench.params, b) for b in batches]}, bench.settings)
+                    "jit_stream": lambda: compiled_stream(bench.params, sp, everything, key),
+                    "host": lambda: [host(bench.params, b) for b in batches]}, s)
         flops = count_flops(jitted_scan, bench.params, sp, batches[0], key)
         episodes = size * len(batches)
         work = [work_statistics(r, cfg.rollout) for r in refs]
@@ -486,16 +508,19 @@ def measure_rollout(bench: Bench) -> dict[str, Any]:
             "batch": size, "num_batches": len(batches), "episodes": episodes,
             "jit": {**t["jit"], "episodes_per_s": episodes / t["jit"]["median_s"]},
             "jit_scan": {**t["jit_scan"], "episodes_per_s": episodes / t["jit_scan"]["median_s"]},
+            "jit_stream": {**t["jit_stream"], "episodes_per_s": episodes / t["jit_stream"]["median_s"]},
             "host": {**t["host"], "episodes_per_s": episodes / t["host"]["median_s"],
                      "first_call_s": host_first},
             "speedup_jit_over_host": t["host"]["median_s"] / t["jit"]["median_s"],
+            "speedup_stream_over_host": t["host"]["median_s"] / t["jit_stream"]["median_s"],
             "speedup_early_exit": t["jit_scan"]["median_s"] / t["jit"]["median_s"],
-            "compile": compile_time, "compile_scan": scan_compile,
+            "compile": compile_time, "compile_scan": scan_compile, "compile_stream": stream_compile,
             "memory": memory_bytes(compiled),
             "flops_scan": flops, "xla_cost_scan": xla_cost(compiled_scan),
             "flops_per_s_scan": flops["total"] * len(batches) / t["jit_scan"]["median_s"],
             "agreement": _worst_agreement([_agreement(r, h) for r, h in zip(refs, firsts)]),
-            "agreement_scan": _worst_agreement([_agreement(r, s) for r, s in zip(refs, scans)]),
+            "agreement_scan": _worst_agreement([_agreement(r, x) for r, x in zip(refs, scans)]),
+            "agreement_stream": _worst_agreement([_agreement(r, x) for r, x in zip(refs, streams)]),
             "work": {k: float(np.mean([w[k] for w in work])) for k in work[0]},
         }
     return out
@@ -782,12 +807,15 @@ def targets(results: dict) -> dict[str, Any]:
     out["iteration_b28_s <= 0.55"] = {"value": it, "holds": it <= 0.55}
     frac = results["train"]["step"]["flops_per_s"] / results["matmul"]["flops_per_s"]
     out["train_step_fraction_of_matmul >= 0.25"] = {"value": frac, "holds": frac >= 0.25}
-    ratios = [results["rollout"][k]["speedup_jit_over_host"] for k in sorted(results["rollout"], key=int)]
-    out["jit_beats_host_at_every_batch, growing"] = {
-        "value": ratios, "holds": all(r > 1 for r in ratios) and all(b > a for a, b in zip(ratios, ratios[1:]))}
+    sizes = sorted(results["rollout"], key=int)
+    for label, key in (("streamed, as make eval runs it", "speedup_stream_over_host"),
+                       ("batched rollout", "speedup_jit_over_host")):
+        ratios = [results["rollout"][k][key] for k in sizes]
+        out[f"jit_beats_host_at_every_batch, growing ({label})"] = {
+            "value": ratios, "holds": all(r > 1 for r in ratios) and all(b > a for a, b in zip(ratios, ratios[1:]))}
     c = results["train"]["step"]["compile"]["total_s"]
     out["train_step_compile_s < 30"] = {"value": c, "holds": c < 30}
-    worst = max(results["rollout"][k]["compile"]["total_s"] for k in results["rollout"])
+    worst = max(results["rollout"][k][name]["total_s"] for k in sizes for name in ("compile", "compile_stream"))
     out["rollout_compile_s < 20 (worst batch)"] = {"value": worst, "holds": worst < 20}
     proxy = results["scaling"]["proxy"]
     if len(proxy) > 1:
@@ -808,17 +836,18 @@ def format_table(results: dict) -> str:
         f"load average at start {m['load_start']}, at end {m.get('load_end')}; XLA_FLAGS={m.get('xla_flags')!r}",
         f"matmul {mm['size']}^3 f32: {gflops(mm['flops_per_s']):.1f} GFLOP/s (median {mm['median_s'] * 1e3:.1f} ms)",
         "",
-        "rollout (Mode.ARGMAX)  episodes  jit ep/s  scan ep/s  host ep/s  jit/host  compile s"
-        "  scan GFLOP/s  %matmul  same traj",
+        "rollout (Mode.ARGMAX)  episodes  stream ep/s  jit ep/s  scan ep/s  host ep/s  stream/host  jit/host"
+        "  compile s (jit, stream)  scan GFLOP/s  %matmul  same traj (jit, stream)",
     ]
     for k in sorted(results["rollout"], key=int):
         r = results["rollout"][k]
         lines.append(
-            f"  batch {k:>4}           {r['episodes']:5d}  {r['jit']['episodes_per_s']:8.2f}"
-            f"   {r['jit_scan']['episodes_per_s']:8.2f}   {r['host']['episodes_per_s']:8.2f}"
-            f"  {r['speedup_jit_over_host']:8.2f}   {r['compile']['total_s']:8.1f}"
-            f"   {gflops(r['flops_per_s_scan']):10.2f}  {100 * r['flops_per_s_scan'] / mm['flops_per_s']:6.1f}%"
-            f"  {100 * r['agreement']['same_trajectory']:6.1f}%")
+            f"  batch {k:>4}           {r['episodes']:5d}  {r['jit_stream']['episodes_per_s']:11.2f}"
+            f"  {r['jit']['episodes_per_s']:8.2f}   {r['jit_scan']['episodes_per_s']:8.2f}"
+            f"   {r['host']['episodes_per_s']:8.2f}  {r['speedup_stream_over_host']:11.2f}"
+            f"  {r['speedup_jit_over_host']:8.2f}  {r['compile']['total_s']:8.1f}, {r['compile_stream']['total_s']:5.1f}"
+            f"          {gflops(r['flops_per_s_scan']):10.2f}  {100 * r['flops_per_s_scan'] / mm['flops_per_s']:6.1f}%"
+            f"  {100 * r['agreement']['same_trajectory']:5.1f}%, {100 * r['agreement_stream']['same_trajectory']:5.1f}%")
     for k in sorted(results["rollout"], key=int):
         w = results["rollout"][k]["work"]
         lines.append(
