@@ -206,9 +206,11 @@ EPISODES_PER_SLOT = 4
 
 
 def stream_slots(batch_size: int, mesh: jax.sharding.Mesh | None) -> int | None:
-    """Slots for streaming a model's evaluation batches; None (the batched rollout) with a mesh,
-    whose devices each take a fixed shard of the batch."""
-    return None if mesh is not None else max(1, batch_size // EPISODES_PER_SLOT)
+    """Slots for streaming a model's evaluation batches; None (the batched rollout) on a mesh of
+    several devices, each of which takes a fixed shard of the batch."""
+    if mesh is not None and mesh.size > 1:
+        return None
+    return max(1, batch_size // EPISODES_PER_SLOT)
 
 
 @functools.lru_cache(maxsize=None)

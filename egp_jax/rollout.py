@@ -17,6 +17,9 @@ Per decision (`decision_step`, a named top-level function):
 
 A finished episode is a no-op. Nothing inside touches Python objects; viewpoint names are
 mapped back only when trajectories are written out (`egp_jax.trajectory.to_submission`).
+
+Entry points: `rollout` (a batch, vmapped; sampled for training or greedy) and `rollout_stream`
+(greedy, continuous batching: a batch of episodes through fewer slots, as evaluation runs it).
 """
 from __future__ import annotations
 

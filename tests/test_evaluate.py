@@ -4,6 +4,7 @@ import json
 import os
 import pathlib
 import tempfile
+import types
 
 import jax
 import numpy as np
@@ -161,7 +162,9 @@ def test_streamed_model_evaluation_equals_the_batched_one(run_dir):
                                        progress=False)
 
     batched, streamed = result(None), result(evaluate.stream_slots(8, None))
-    assert evaluate.stream_slots(8, None) == 2 and evaluate.stream_slots(8, parallel.make_mesh(1)) is None
+    # Training and `evaluate_run` always pass a mesh; one device streams, several shard instead.
+    assert evaluate.stream_slots(8, None) == evaluate.stream_slots(8, parallel.make_mesh(1)) == 2
+    assert evaluate.stream_slots(8, types.SimpleNamespace(size=2)) is None
     assert streamed.submission == batched.submission
     assert batched.per_episode["decisions"].min() < batched.per_episode["decisions"].max()
     for name, value in batched.summary.items():
