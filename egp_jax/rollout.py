@@ -498,9 +498,14 @@ def rollout_stream(
         new_index = state.next_episode + jnp.cumsum(done.astype(jnp.int32)) - 1
         refill = done & (new_index < num_episodes)
         new_index = jnp.where(refill, new_index, state.episode)
-        fresh = start(jnp.minimum(new_index, num_episodes - 1))
+        # New carries only at ticks where some slot refills (a batch-level predicate: a branch).
+        carry = jax.lax.cond(
+            jnp.any(refill),
+            lambda: jax.vmap(_select)(refill, start(jnp.minimum(new_index, num_episodes - 1)), carry),
+            lambda: carry,
+        )
         return _Stream(
-            carry=_select_rows(refill, fresh, carry), episode=new_index, step=jnp.where(refill, 0, step),
+            carry=carry, episode=new_index, step=jnp.where(refill, 0, step),
             live=jnp.where(done, refill, state.live),
             next_episode=jnp.minimum(state.next_episode + jnp.sum(done.astype(jnp.int32)), num_episodes),
             records=records, final=final, num_steps=num_steps,
@@ -523,11 +528,6 @@ def rollout_stream(
 
 def _unkeyed(carry: EpisodeCarry) -> EpisodeCarry:
     return carry._replace(key=None)
-
-
-def _select_rows(pred: jax.Array, on_true, on_false):
-    """Per-row `_select` of batched trees: pred [W] picks rows of on_true over on_false."""
-    return jax.tree.map(lambda a, b: jnp.where(pred.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), on_true, on_false)
 
 
 def imitation_loss(output: RolloutOutput) -> jax.Array:

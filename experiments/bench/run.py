@@ -29,7 +29,6 @@ import argparse
 import dataclasses
 import datetime
 import faulthandler
-import functools
 import json
 import math
 import os
@@ -451,11 +450,6 @@ def work_statistics(out, config) -> dict[str, float]:
     }
 
 
-def rollout_stream_fn(agent, config, num_slots, params, sim_params, batch, key):
-    """The greedy evaluation as `make eval` runs it: the batch streamed through `num_slots` slots."""
-    return rollout_lib.rollout_stream(agent, params, config, sim_params, batch, key, num_slots)
-
-
 def measure_rollout(bench: Bench) -> dict[str, Any]:
     """Jitted evaluation rollout against the host loop, per batch size.
 
@@ -487,7 +481,10 @@ def measure_rollout(bench: Bench) -> dict[str, Any]:
         num_batches = max(s.rollout_min_batches, -(-s.rollout_min_episodes // size))
         batches = [bench.batch(size, seed=i) for i in range(num_batches)]
         everything = jax.tree.map(lambda *x: np.concatenate(x), *batches)
-        streamed = functools.partial(rollout_stream_fn, agent, cfg.rollout, size)
+
+        def streamed(params, sim_params, batch, key, slots=size):  # as `make eval` runs a model
+            return rollout_lib.rollout_stream(agent, params, cfg.rollout, sim_params, batch, key, slots)
+
         compiled, compile_time = compile_timed(jitted, bench.params, sp, batches[0], key)
         compiled_scan, scan_compile = compile_timed(jitted_scan, bench.params, sp, batches[0], key)
         compiled_stream, stream_compile = compile_timed(streamed, bench.params, sp, everything, key)
