@@ -36,6 +36,7 @@ masked edges carry no message, and padded node rows of the output are zero.
 """
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable
 
 import flax.linen as nn
@@ -63,6 +64,9 @@ class EdgeList:
     # edge then computes the message function of its own type only (the agent's graph), not all
     # F of them weighted by zeros (the soft proxy graph).
     edge_type: jax.Array | None = None
+    # Set by `fully_connected_edges`: the edges are all N'^2 ordered pairs of `dense` nodes in
+    # row-major order (edge i * N' + j is i -> j), so gathers are broadcasts and sums reductions.
+    dense: int | None = struct.field(pytree_node=False, default=None)
 
     @property
     def num_types(self) -> int:
@@ -116,6 +120,7 @@ def fully_connected_edges(connectivity: jax.Array, feature: jax.Array) -> EdgeLi
         weight=connectivity.reshape(num_types, size * size).T,
         feature=feature.reshape(size * size, feature.shape[-1]),
         mask=jnp.ones((size * size,), bool),
+        dense=size,
     )
 
 
@@ -137,11 +142,14 @@ class Incidence:
     src_one_hot: jax.Array | None  # [E, N] float32 (masked rows zero), or None for index ops
     dst_one_hot: jax.Array | None  # [E, N] float32
     num_nodes: int = struct.field(pytree_node=False)
+    dense: bool = struct.field(pytree_node=False, default=False)
 
     @classmethod
     def of(cls, edges: EdgeList, num_nodes: int) -> "Incidence":
         src = jnp.where(edges.mask, jnp.clip(edges.src, 0, num_nodes - 1), 0).astype(jnp.int32)
         dst = jnp.where(edges.mask, jnp.clip(edges.dst, 0, num_nodes - 1), 0).astype(jnp.int32)
+        if edges.dense is not None and edges.dense == num_nodes:
+            return cls(src, dst, None, None, num_nodes, dense=True)
         if edges.src.shape[0] * num_nodes > ONE_HOT_MAX_PAIRS:
             return cls(src, dst, None, None, num_nodes)
         keep = edges.mask[:, None]
@@ -152,6 +160,10 @@ class Incidence:
         """x [N, ...] -> [E, ...] at each edge's `end` ("src" or "dst"); masked edges read 0
         in one-hot mode and node 0 in index mode (callers mask them either way)."""
         index, one_hot = (self.src, self.src_one_hot) if end == "src" else (self.dst, self.dst_one_hot)
+        if self.dense:
+            n = self.num_nodes
+            grid = x[:, None] if end == "src" else x[None, :]
+            return jnp.broadcast_to(grid, (n, n, *x.shape[1:])).reshape(n * n, *x.shape[1:])
         if one_hot is None:
             return x[index]
         return jnp.einsum("en,n...->e...", one_hot, x, precision=jax.lax.Precision.HIGHEST)
@@ -169,6 +181,9 @@ class Incidence:
     def scatter_sum(self, messages: jax.Array, end: str) -> jax.Array:
         """messages [E, ...] -> [N, ...] summed at each edge's `end` (masked edges must be 0)."""
         index, one_hot = (self.src, self.src_one_hot) if end == "src" else (self.dst, self.dst_one_hot)
+        if self.dense:
+            n = self.num_nodes
+            return jnp.sum(messages.reshape(n, n, *messages.shape[1:]), axis=1 if end == "src" else 0)
         if one_hot is None:
             return jax.ops.segment_sum(messages, index, num_segments=self.num_nodes)
         return jnp.einsum("en,e...->n...", one_hot, messages, precision=jax.lax.Precision.HIGHEST)
@@ -190,24 +205,25 @@ def _project_on_edges(num_nodes: int, num_edges: int, num_types: int, d: int, ty
     return on_edges < on_nodes
 
 
-class _TypedProjection(nn.Module):
-    """x [..., Din] -> [..., T, d]: one linear map per message-function type, no bias. Called
-    with a slice of the types, it computes only those (the parameter is the full [Din, T, d]
-    kernel, laid out as `nn.DenseGeneral((T, d), use_bias=False)`'s)."""
+class _TypedKernel(nn.Module):
+    """The parameters of one linear map per message-function type: kernel [Din, T, d] (and,
+    with `use_bias`, bias [T, d]), laid out and initialised as `nn.DenseGeneral((T, d))`'s."""
 
     num_types: int
     features: int
-    dtype: Any = None
+    use_bias: bool = False
     param_dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jax.Array, types: slice = slice(None)) -> jax.Array:
-        shape = (x.shape[-1], self.num_types, self.features)
+    def __call__(self, in_features: int) -> tuple[jax.Array, jax.Array | None]:
+        shape = (in_features, self.num_types, self.features)
         init = lambda key, shape, dtype: nn.initializers.lecun_normal()(  # noqa: E731
             key, (shape[0], shape[1] * shape[2]), dtype).reshape(shape)
         kernel = self.param("kernel", init, shape, self.param_dtype)
-        dtype = self.dtype or jnp.result_type(x, kernel)
-        return jnp.einsum("...i,itd->...td", x.astype(dtype), kernel[:, types].astype(dtype))
+        bias = None
+        if self.use_bias:
+            bias = self.param("bias", nn.initializers.zeros_init(), shape[1:], self.param_dtype)
+        return kernel, bias
 
 
 class GNN(nn.Module):
@@ -264,21 +280,42 @@ class GNN(nn.Module):
             edge_context = nn.Dense(d, use_bias=False, name="edge_context", **dense)(context)
             e1 = act(nn.Dense(d, name="edge_input", **dense)(feature) + edge_context[None, :])
             # Types [0, F) are received at dst (M), types [F, 2F) at src (Mᵀ).
-            edge_term = nn.DenseGeneral((2 * num_types, d), name="message_edge", **dense)(e1)  # [E, 2F, d]
-            receiver = _TypedProjection(2 * num_types, d, name="message_receiver", **dense)
-            sender = _TypedProjection(2 * num_types, d, name="message_sender", **dense)
+            typed_kernel = functools.partial(_TypedKernel, 2 * num_types, d, param_dtype=self.param_dtype)
+            edge_kernel, edge_bias = typed_kernel(use_bias=True, name="message_edge")(d)  # [d, 2F, d], [2F, d]
+            receiver, _ = typed_kernel(name="message_receiver")(d)
+            sender, _ = typed_kernel(name="message_sender")(d)
+            dtype = self.dtype or jnp.result_type(h, receiver)
+            edge_kernel, edge_bias, receiver, sender = (x.astype(dtype) for x in (edge_kernel, edge_bias, receiver, sender))
             aggregator = nn.GRUCell(d, recurrent_kernel_init=TORCH_RNN_INIT, name="aggregator", **dense)
             of_m, of_mt = slice(0, num_types), slice(num_types, 2 * num_types)  # M types, Mᵀ types
+            project = lambda x, kernel: jnp.einsum("...i,itd->...td", x.astype(dtype), kernel)  # noqa: E731
             typed = edges.edge_type is not None
-            # Typed edges carry one message function each: select it before the nonlinearity
-            # (exact: one weight is 1, the others 0), so activations are [E, d], not [E, F, d].
             if typed:
+                # Each typed edge carries one message function per end, of its own type (its
+                # weight row is one-hot): [at_dst, at_src] = (one_hot(type) ⊗ inputs) @ K, with K
+                # the per-type kernels stacked, gives both ends' pre-activations [E, d] in one
+                # product, computing no other type's.
+                pair = lambda at_dst, at_src: jnp.stack([at_dst, at_src], axis=2)  # noqa: E731  [Din, F, 2, d]
+
+                def typed_pair(inputs, kernels):  # inputs: P arrays [E, Din]; kernels: P of [Din, F, 2, d]
+                    x = jnp.concatenate(inputs, axis=-1).astype(dtype)  # [E, P Din]
+                    x = (weight[:, :, None].astype(dtype) * x[:, None, :]).reshape(num_edges, -1)  # [E, F P Din]
+                    k = jnp.transpose(jnp.stack(kernels), (2, 0, 1, 3, 4)).reshape(x.shape[-1], 2 * d)
+                    y = x @ k
+                    return y[:, :d], y[:, d:]
+
+                edge_at_dst, edge_at_src = typed_pair([e1], [pair(edge_kernel[:, of_m], edge_kernel[:, of_mt])])
+                bias = weight.astype(dtype) @ jnp.concatenate([edge_bias[of_m], edge_bias[of_mt]], axis=-1)  # [E, 2d]
+                edge_at_dst, edge_at_src = edge_at_dst + bias[:, :d], edge_at_src + bias[:, d:]
+                # On the receiving end (dst for M, src for Mᵀ) and the sending end.
+                kernel_at_dst = pair(receiver[:, of_m], sender[:, of_mt])  # applied to v_dst
+                kernel_at_src = pair(sender[:, of_m], receiver[:, of_mt])  # applied to v_src
                 edge_type = jnp.clip(edges.edge_type, 0, num_types - 1)
-                select = lambda x: jnp.einsum("ef,efd->ed", weight, x)  # noqa: E731
                 take = lambda x, end: incidence.gather_typed(x, end, edge_type)  # noqa: E731
             else:
-                select, take = (lambda x: x), incidence.gather
-            edge_at_dst, edge_at_src = select(edge_term[:, of_m]), select(edge_term[:, of_mt])
+                edge_term = project(e1, edge_kernel) + edge_bias[None]  # [E, 2F, d]
+                edge_at_dst, edge_at_src = edge_term[:, of_m], edge_term[:, of_mt]
+                take = incidence.gather
 
             def deliver(pre_activation, end):  # [E, (F,) d] -> [N, d] summed at the receivers
                 message = act(pre_activation) if typed else jnp.einsum("ef,efd->ed", weight, act(pre_activation))
@@ -289,10 +326,13 @@ class GNN(nn.Module):
             for _ in range(self.num_steps):
                 if project_on_edges:
                     h_src, h_dst = incidence.gather(h, "src"), incidence.gather(h, "dst")  # [E, d]
-                    at_dst = select(receiver(h_dst, of_m) + sender(h_src, of_m))
-                    at_src = select(receiver(h_src, of_mt) + sender(h_dst, of_mt))
+                    if typed:
+                        at_dst, at_src = typed_pair([h_dst, h_src], [kernel_at_dst, kernel_at_src])
+                    else:
+                        at_dst = project(h_dst, receiver[:, of_m]) + project(h_src, sender[:, of_m])
+                        at_src = project(h_src, receiver[:, of_mt]) + project(h_dst, sender[:, of_mt])
                 else:
-                    as_receiver, as_sender = receiver(h), sender(h)  # [N, 2F, d]
+                    as_receiver, as_sender = project(h, receiver), project(h, sender)  # [N, 2F, d]
                     at_dst = take(as_receiver[:, of_m], "dst") + take(as_sender[:, of_m], "src")
                     at_src = take(as_receiver[:, of_mt], "src") + take(as_sender[:, of_mt], "dst")
                 at_dst, at_src = at_dst + edge_at_dst, at_src + edge_at_src

@@ -63,10 +63,12 @@ class RolloutConfig:
     (`update_along_route`, as the paper) or, with `max_route_updates = u`, on the last u of them:
     a speed knob, since under vmap each possible update is computed for every episode.
 
-    `early_exit` (greedy `Mode.ARGMAX` rollouts only) runs the decisions and each jump's decoder
-    updates as `lax.while_loop`s that stop once no episode of the batch needs another one, instead
-    of scanning every slot: the same outputs, less work. It is not reverse-differentiable, so
-    sampled (training) rollouts always scan.
+    `early_exit` skips work no episode of the batch needs, with the same outputs. Greedy
+    (`Mode.ARGMAX`) rollouts run the decisions and each jump's decoder updates as
+    `lax.while_loop`s that stop once no episode needs another one. Sampled (training) rollouts
+    must scan their decisions (reverse mode needs a fixed trip count) but run each decision's
+    route updates in batch-level rounds, only as many as the batch needs, with a hand-written
+    VJP (`_batch_route_updates`). Off, every slot is scanned.
     """
 
     max_decisions: int = 10
@@ -184,35 +186,14 @@ def _node_embeddings(ctx: _Context, obs: Observation, out: DecoderOutput):
 class _Hop(NamedTuple):
     """What one walked hop leaves for the decoder updates."""
 
-    observation: Observation  # at the node the hop arrived at, facing along the hop
+    state: SimState  # at the node the hop arrived at, facing along the hop
     action_feature: jax.Array  # [F + 128] the hop's candidate input at the node it left
     update: jax.Array  # [] bool an intermediate hop whose observation updates the decoder
 
 
-def walk_route(
-    ctx: _Context, carry: EpisodeCarry, hops: jax.Array, hop_mask: jax.Array, step: jax.Array | None = None
-) -> EpisodeCarry:
-    """Walks node slots `hops` (masked) hop by hop in the simulator.
-
-    Every hop is a simulator step and is recorded in the trajectory. Then the decoder takes one
-    step on the observation of each intermediate node (all but the last hop's, whose
-    observation starts the next decision), at most `config.num_route_updates` of them: the last
-    ones before the target. The last hop's feature becomes the decoder's previous action.
-
-    Moving and updating are two loops so that the (cheap) walk covers every possible hop while
-    the (costly) decoder runs at most `num_route_updates` times. Under vmap every step of a scan
-    is computed for every episode, whether or not its route is that long; a greedy rollout stops
-    its update loop once no episode of the batch needs more (`early_exit`). Sampled (training)
-    rollouts scan every slot: skipping the slots no episode needs with a batch-reduced `cond`
-    was measured (issue 6 note): 2x the train step's memory and slower; with remat, within
-    noise of the plain scan (11.2 vs 11.8 s at batch 28). Bounding the update slots by what
-    decision t allows (t intermediate nodes at most; none after the last decision) with a
-    checkpointed `lax.cond` on the unbatched scan counter was exact but only 1.05x faster at
-    batch 28 (a bare `cond` stacks the decoder kernels as per-slot residuals: 3.1 -> 8.4 GiB).
-
-    `step` (the decision's index, or None): with early exit, the last decision's jump updates
-    nothing, since the decoder state after it feeds no output.
-    """
+def _walk(ctx: _Context, carry: EpisodeCarry, hops: jax.Array, hop_mask: jax.Array) -> tuple[EpisodeCarry, _Hop]:
+    """The moves of `walk_route`: the carry after walking, and the decoder updates still due
+    ([num_route_updates] hops; the carry's decoder already holds the last hop's feature)."""
     graph = carry.graph
 
     def hop(c: EpisodeCarry, inputs):
@@ -233,37 +214,72 @@ def walk_route(
 
     carry, (states, features) = jax.lax.scan(hop, carry, (hops, hop_mask))
     num_updates = ctx.config.num_route_updates
-    if num_updates == 0:
-        return carry
     # Intermediate hops are those followed by another real hop (masks are prefixes); take the
     # last `num_updates` of them, in walking order.
     num_hops = jnp.sum(hop_mask.astype(jnp.int32))
     index = jnp.maximum(num_hops - 1 - num_updates, 0) + jnp.arange(num_updates)
     use = index < num_hops - 1
     index = jnp.minimum(index, hops.shape[0] - 1)
-    at = jax.tree.map(lambda x: x[index], states)
-    observations = jax.vmap(lambda st: simulator.observe(ctx.sim_params, st))(at)
+    return carry, _Hop(jax.tree.map(lambda x: x[index], states), features[index], use)
 
-    def update(decoder: DecoderState, h: _Hop):
-        updated, _ = _decode(ctx, decoder.replace(prev_action=h.action_feature), h.observation)
-        return _select(h.update, updated, decoder), None
 
-    final_action = carry.decoder.prev_action
-    pending = _Hop(observations, features[index], use)
+def _update_decoder(agent: Agent, params: Params, text: jax.Array, token_mask: jax.Array,
+                    sim_params: SimParams, decoder: DecoderState, hop: _Hop) -> DecoderState:
+    """One decoder step on an intermediate hop's observation (a no-op unless `hop.update`)."""
+    obs = simulator.observe(sim_params, hop.state)
+    updated, _ = agent.apply(
+        {"params": params}, decoder.replace(prev_action=hop.action_feature), text, token_mask,
+        candidate_inputs(obs), obs.candidate_mask, method=Agent.decode,
+    )
+    return _select(hop.update, updated, decoder)
+
+
+def _update_along_route(ctx: _Context, decoder: DecoderState, pending: _Hop, step: jax.Array | None) -> DecoderState:
+    """The decoder updates of `walk_route` for one episode, in walking order."""
+    if ctx.config.num_route_updates == 0:
+        return decoder
+
+    def update(d: DecoderState, h: _Hop):
+        return _update_decoder(ctx.agent, ctx.params, ctx.text, ctx.episode.token_mask, ctx.sim_params, d, h), None
+
+    final_action = decoder.prev_action
     if _exits_early(ctx):
         # `use` is a prefix: stop after the last needed update (under vmap, the batch's last).
         # After the last decision's jump the decoder state feeds no output: no update at all.
         last = step is not None and step == ctx.config.max_decisions - 1
-        num_needed = jnp.where(last, 0, jnp.sum(use.astype(jnp.int32)))
+        num_needed = jnp.where(last, 0, jnp.sum(pending.update.astype(jnp.int32)))
 
         def update_while(state):
-            i, decoder = state
-            return i + 1, update(decoder, jax.tree.map(lambda x: x[i], pending))[0]
+            i, d = state
+            return i + 1, update(d, jax.tree.map(lambda x: x[i], pending))[0]
 
-        _, decoder = jax.lax.while_loop(lambda state: state[0] < num_needed, update_while, (0, carry.decoder))
+        _, decoder = jax.lax.while_loop(lambda state: state[0] < num_needed, update_while, (0, decoder))
     else:
-        decoder, _ = jax.lax.scan(update, carry.decoder, pending)
-    return carry._replace(decoder=decoder.replace(prev_action=final_action))
+        decoder, _ = jax.lax.scan(update, decoder, pending)
+    return decoder.replace(prev_action=final_action)
+
+
+def walk_route(
+    ctx: _Context, carry: EpisodeCarry, hops: jax.Array, hop_mask: jax.Array, step: jax.Array | None = None
+) -> EpisodeCarry:
+    """Walks node slots `hops` (masked) hop by hop in the simulator.
+
+    Every hop is a simulator step and is recorded in the trajectory. Then the decoder takes one
+    step on the observation of each intermediate node (all but the last hop's, whose
+    observation starts the next decision), at most `config.num_route_updates` of them: the last
+    ones before the target. The last hop's feature becomes the decoder's previous action.
+
+    Moving and updating are two loops so that the (cheap) walk covers every possible hop while
+    the (costly) decoder runs at most `num_route_updates` times. Under vmap every step of a scan
+    is computed for every episode, whether or not its route is that long; a greedy rollout stops
+    its update loop once no episode of the batch needs more (`early_exit`), and a sampled one
+    runs the batch's updates round by round outside the vmap (`rollout`, `_batch_route_updates`).
+
+    `step` (the decision's index, or None): with early exit, the last decision's jump updates
+    nothing, since the decoder state after it feeds no output.
+    """
+    carry, pending = _walk(ctx, carry, hops, hop_mask)
+    return carry._replace(decoder=_update_along_route(ctx, carry.decoder, pending, step))
 
 
 def _exits_early(ctx: _Context) -> bool:
@@ -272,6 +288,14 @@ def _exits_early(ctx: _Context) -> bool:
 
 def decision_step(ctx: _Context, carry: EpisodeCarry, step: jax.Array) -> tuple[EpisodeCarry, DecisionRecord]:
     """One decision of one episode (see the module docstring); a no-op once the episode ended."""
+    carry, record, pending = _decide(ctx, carry, step)
+    return carry._replace(decoder=_update_along_route(ctx, carry.decoder, pending, step)), record
+
+
+def _decide(ctx: _Context, carry: EpisodeCarry, step: jax.Array) -> tuple[EpisodeCarry, DecisionRecord, _Hop]:
+    """`decision_step` up to the jump's decoder updates, which it returns (their `update` is
+    False unless the episode walked a route with intermediate hops): applying them afterwards
+    to the returned carry's decoder completes the decision."""
     cfg = ctx.config
     sim_state, graph = carry.sim_state, carry.graph
     obs = simulator.observe(ctx.sim_params, sim_state)
@@ -322,8 +346,9 @@ def decision_step(ctx: _Context, carry: EpisodeCarry, step: jax.Array) -> tuple[
     active = ~sim_state.ended
     moved = carry._replace(decoder=decoder, graph=graph, key=key)
     # A finished episode walks nothing (its result is discarded below): under vmap, its route
-    # would otherwise lengthen the batch's early-exit loops.
-    walked = walk_route(ctx, moved, routes[action], route_masks[action] & (action != current) & active, step)
+    # would otherwise lengthen the batch's early-exit loops. Stopping walks nothing either, so
+    # only a walked jump leaves decoder updates due, and they commute with the selects below.
+    walked, pending = _walk(ctx, moved, routes[action], route_masks[action] & (action != current) & active)
     stopped = moved._replace(sim_state=simulator.end(sim_state))
     new = _select(stop, stopped, walked)
     # The decision budget is spent: the episode ends where it stands.
@@ -335,7 +360,7 @@ def decision_step(ctx: _Context, carry: EpisodeCarry, step: jax.Array) -> tuple[
         route_hops=jnp.where(stop | ~active, 0, jnp.sum(route_masks[action].astype(jnp.int32))),
     )
     record = _select(active, record, inactive_record(carry.graph))
-    return _select(active, new, carry._replace(key=key)), record
+    return _select(active, new, carry._replace(key=key)), record, pending
 
 
 def inactive_record(graph: PlannerGraph) -> DecisionRecord:
@@ -412,15 +437,114 @@ def rollout(
 ) -> RolloutOutput:
     """Rolls out a batch of episodes (vmapped). Jittable with `agent`, `config`, `mode` static.
 
+    A sampled rollout with `config.early_exit` scans the decisions over the batch and runs each
+    decision's route updates at batch level, only as many rounds as the batch needs
+    (`_batch_route_updates`); otherwise each episode is rolled out by `rollout_episode` under
+    vmap. Both give the same outputs (tested), and the same gradients.
+
     Args:
       batch: an EpisodeBatch with a leading [B] axis.
       key: a `jax.random.key`; split per episode.
     """
     keys = jax.random.split(key, batch.scan.shape[0])
+    if mode is Mode.SAMPLE and config.early_exit and config.num_route_updates > 0:
+        return _rollout_batch_updates(agent, params, config, sim_params, batch, keys)
     carry, records = jax.vmap(
         lambda e, k: rollout_episode(agent, params, config, sim_params, e, k, mode)
     )(batch, keys)
     return _output(carry, records)
+
+
+def _rollout_batch_updates(
+    agent: Agent, params: Params, config: RolloutConfig, sim_params: SimParams,
+    batch: EpisodeBatch, keys: jax.Array,
+) -> RolloutOutput:
+    """The sampled `rollout`, decisions scanned over the batch (a scan of vmapped decisions is
+    the vmapped scan of `rollout_episode`), with the route updates taken out of the vmap."""
+    text, h0, c0 = jax.vmap(
+        lambda tokens, mask: agent.apply({"params": params}, tokens, mask, method=Agent.encode)
+    )(batch.tokens, batch.token_mask)
+    carry = jax.vmap(lambda e, h, c, k: start_episode(agent, config, sim_params, e, h, c, k))(batch, h0, c0, keys)
+
+    def decide(c, step, episode, episode_text):
+        return _decide(_Context(agent, params, config, sim_params, episode, episode_text, Mode.SAMPLE), c, step)
+
+    def step_fn(carry: EpisodeCarry, step: jax.Array):
+        carry, record, pending = jax.vmap(decide, in_axes=(0, None, 0, 0))(carry, step, batch, text)
+        # After the last decision the decoder state feeds no output: no updates.
+        pending = pending._replace(update=pending.update & (step < config.max_decisions - 1))
+        decoder = _batch_route_updates(agent, params, text, batch.token_mask, sim_params, carry.decoder, pending)
+        return carry._replace(decoder=decoder), record
+
+    carry, records = jax.lax.scan(step_fn, carry, jnp.arange(config.max_decisions))
+    return _output(carry, jax.tree.map(lambda r: jnp.swapaxes(r, 0, 1), records))
+
+
+def _route_update_round(agent: Agent, params: Params, text: jax.Array, token_mask: jax.Array,
+                        sim_params: SimParams, decoder: DecoderState, hop: _Hop) -> DecoderState:
+    """One round of route updates over the batch: [B] decoders, [B] hops."""
+    return jax.vmap(lambda t, m, d, h: _update_decoder(agent, params, t, m, sim_params, d, h))(
+        text, token_mask, decoder, hop)
+
+
+def _batch_route_updates(agent: Agent, params: Params, text: jax.Array, token_mask: jax.Array,
+                         sim_params: SimParams, decoder: DecoderState, pending: _Hop) -> DecoderState:
+    """The route updates of one decision for the whole batch ([B] decoders, [B, U] pending
+    hops), in rounds: round k updates every episode whose jump has more than k intermediate
+    hops due, and only the rounds some episode needs run (a `while_loop`).
+
+    Under vmap (`rollout_episode`) each of the U update slots is computed for every episode;
+    on R2R a batch needs about 3 rounds a decision of U = 10. A while loop has no reverse-mode
+    derivative, so the gradient is written by hand (`jax.custom_vjp`): the forward pass keeps
+    each round's input state, the backward pass runs the rounds' VJPs in reverse, again only
+    the needed ones. It is the VJP of the same computation (tested against the scanned one).
+    """
+    final_action = decoder.prev_action
+    rounds = pending.update.shape[1]
+
+    def run(params, text, decoder, token_mask, sim_params, pending):
+        num_rounds = jnp.max(jnp.sum(pending.update.astype(jnp.int32), axis=1))  # `update` is a prefix
+
+        def body(state):
+            k, d, saved = state
+            saved = jax.tree.map(lambda buf, x: buf.at[k].set(x), saved, d)
+            hop = jax.tree.map(lambda x: x[:, k], pending)
+            return k + 1, _route_update_round(agent, params, text, token_mask, sim_params, d, hop), saved
+
+        saved = jax.tree.map(lambda x: jnp.zeros((rounds, *x.shape), x.dtype), decoder)
+        _, decoder, saved = jax.lax.while_loop(lambda state: state[0] < num_rounds, body, (0, decoder, saved))
+        return decoder, (num_rounds, saved)
+
+    # Every input is an argument (none closed over): the backward pass is traced outside the
+    # decision scan, where the scan's values no longer exist.
+    @jax.custom_vjp
+    def updates(params, text, decoder, token_mask, sim_params, pending):
+        return run(params, text, decoder, token_mask, sim_params, pending)[0]
+
+    def forward(params, text, decoder, token_mask, sim_params, pending):
+        out, (num_rounds, saved) = run(params, text, decoder, token_mask, sim_params, pending)
+        return out, (params, text, token_mask, sim_params, pending, num_rounds, saved)
+
+    def backward(residuals, grad):
+        params, text, token_mask, sim_params, pending, num_rounds, saved = residuals
+
+        def body(state):
+            k, g, g_params, g_text = state
+            k = k - 1
+            hop = jax.tree.map(lambda x: x[:, k], pending)
+            _, vjp = jax.vjp(
+                lambda p, t, d: _route_update_round(agent, p, t, token_mask, sim_params, d, hop),
+                params, text, jax.tree.map(lambda buf: buf[k], saved),
+            )
+            dp, dt, dd = vjp(g)
+            return k, dd, jax.tree.map(jnp.add, g_params, dp), g_text + dt
+
+        zeros = (jax.tree.map(jnp.zeros_like, params), jnp.zeros_like(text))
+        _, g, g_params, g_text = jax.lax.while_loop(lambda state: state[0] > 0, body, (num_rounds, grad, *zeros))
+        return g_params, g_text, g, None, None, None
+
+    updates.defvjp(forward, backward)
+    return updates(params, text, decoder, token_mask, sim_params, pending).replace(prev_action=final_action)
 
 
 def _output(carry: EpisodeCarry, records: DecisionRecord) -> RolloutOutput:

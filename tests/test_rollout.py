@@ -166,12 +166,49 @@ def test_early_exit_gives_the_same_rollout_as_scanning_every_slot(policy, max_ro
 
 
 def test_early_exit_is_refused_by_nothing_it_cannot_differentiate():
-    """Sampled (training) rollouts scan, so their gradient exists with early_exit on."""
+    """Sampled (training) rollouts scan their decisions (route updates by a custom VJP), so
+    their gradient exists with early_exit on."""
     config = dataclasses.replace(CONFIG, early_exit=True)
     _, sim_params, agent, params, batch = _setup(config=config)
     grads = jax.jit(jax.grad(lambda p: rollout_lib.imitation_loss(
         rollout_lib.rollout(agent, p, config, sim_params, batch, jax.random.key(3), Mode.SAMPLE))))(params)
     assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree.leaves(grads))
+
+
+@pytest.mark.parametrize("max_route_updates", [None, 1], ids=["all_updates", "one_update"])
+def test_batch_route_updates_give_the_scanned_rollout_and_its_gradient(max_route_updates):
+    """Training's rollout (the route updates in rounds outside the vmap, with a hand-written
+    VJP) has the outputs, loss and gradient of the rollout that scans every update slot."""
+    config = dataclasses.replace(CONFIG, max_route_updates=max_route_updates)
+    _, sim_params, agent, _, batch = _setup(PolicyKind.EGP, config)
+    params = rollout_lib.init_params(agent, config, sim_params, jax.tree.map(lambda x: x[0], batch), jax.random.key(3))
+    params = jax.tree.map(lambda x: 3.0 * x, params)
+
+    def run(cfg):
+        def loss(p):
+            out = rollout_lib.rollout(agent, p, cfg, sim_params, batch, jax.random.key(5), Mode.SAMPLE)
+            return rollout_lib.imitation_loss(out), out
+        return jax.device_get(jax.jit(jax.value_and_grad(loss, has_aux=True))(params))
+
+    (loss, fast), grads = run(config)
+    (loss_ref, full), grads_ref = run(dataclasses.replace(config, early_exit=False))
+    hops = np.where(full.active, full.route_hops, 0)
+    assert (hops > 2).any(), "no jump with several intermediate hops: one round would do"
+    for path, a in jax.tree_util.tree_leaves_with_path(fast):
+        b = full
+        for key in path:
+            b = getattr(b, key.name)
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6, err_msg=jax.tree_util.keystr(path))
+    np.testing.assert_allclose(loss, loss_ref, rtol=1e-6)
+    scale = max(float(np.max(np.abs(g))) for g in jax.tree.leaves(grads_ref))
+    for path, g in jax.tree_util.tree_leaves_with_path(grads):
+        ref = grads_ref
+        for key in path:
+            ref = ref[key.key]
+        np.testing.assert_allclose(g, ref, rtol=1e-4, atol=1e-6 * scale, err_msg=jax.tree_util.keystr(path))
+    # The updates shape the gradient (so the comparison above can fail): without them it differs.
+    _, grads_without = run(dataclasses.replace(config, update_along_route=False))
+    assert max(float(np.max(np.abs(a - b))) for a, b in zip(jax.tree.leaves(grads_without), jax.tree.leaves(grads_ref))) > 1e-3 * scale
 
 
 @pytest.mark.parametrize("policy", [PolicyKind.EGP, PolicyKind.LOCAL], ids=["egp", "local"])
