@@ -6,6 +6,7 @@ import dataclasses
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -96,6 +97,18 @@ def test_flop_count_multiplies_scan_bodies():
     check = bench_run.check_flop_counting()
     assert check["scan10"]["counted"] == pytest.approx(10 * check["scan1"]["counted"])
     assert check["scan1"]["counted"] == pytest.approx(check["scan1"]["xla_flops"], rel=0.05)
+
+
+def test_flop_count_weights_while_bodies_by_the_given_trip_count():
+    """A while loop's trip count is unknown to the jaxpr: its body counts `while_trips` times."""
+    x = jnp.ones((8, 8), jnp.float32)
+
+    def loop(x):
+        return jax.lax.while_loop(lambda c: c[0] < 3, lambda c: (c[0] + 1, c[1] @ c[1]), (0, x))[1]
+
+    once, thrice = bench_run.count_flops(loop, x), bench_run.count_flops(loop, x, while_trips=3.0)
+    assert once["while_loops"] == thrice["while_loops"] == 1
+    assert once["dot"] == 2 * 8**3 and thrice["dot"] == 3 * once["dot"]
 
 
 def test_quick_bench_runs_end_to_end(shared_data, tmp_path):

@@ -287,17 +287,17 @@ def _count(jaxpr, totals: dict[str, float], weight: float) -> None:
         if name == "scan":
             _count(eqn.params["jaxpr"].jaxpr, totals, weight * eqn.params["length"])
         elif name == "while":
-            totals["while_loops"] += 1  # trip count unknown: counted once, flagged
+            totals["while_loops"] += 1  # trip count unknown: `while_trips` (default once), flagged
             for key in ("cond_jaxpr", "body_jaxpr"):
-                _count(eqn.params[key].jaxpr, totals, weight)
+                _count(eqn.params[key].jaxpr, totals, weight * totals["while_trips"])
         elif name == "cond":
             branch_totals = []
             for branch in eqn.params["branches"]:
-                t = {"dot": 0.0, "elementwise": 0.0, "while_loops": 0}
+                t = {"dot": 0.0, "elementwise": 0.0, "while_loops": 0, "while_trips": totals["while_trips"]}
                 _count(branch.jaxpr, t, weight)
                 branch_totals.append(t)
             worst = max(branch_totals, key=lambda t: t["dot"] + t["elementwise"])
-            for k in totals:
+            for k in ("dot", "elementwise", "while_loops"):
                 totals[k] += worst[k]
         else:
             for value in eqn.params.values():
@@ -305,19 +305,20 @@ def _count(jaxpr, totals: dict[str, float], weight: float) -> None:
                     _count(sub, totals, weight)
 
 
-def count_flops(fn: Callable, *args) -> dict[str, float]:
+def count_flops(fn: Callable, *args, while_trips: float = 1.0) -> dict[str, float]:
     """FLOPs of `fn(*args)` counted on its jaxpr, scan bodies times their trip count.
 
     A dot_general counts 2 * batch * contracted * free_lhs * free_rhs; elementwise ops one per
     output element, reductions one per input element (as XLA's HloCostAnalysis); data movement
     (gathers, scatters, slices, broadcasts) none. A `cond` counts its costliest branch; a
-    `while` loop (unknown trip count) is counted once and reported in `while_loops`.
+    `while` loop (trip count unknown to the jaxpr) counts its body `while_trips` times (the
+    caller's measured mean; once by default) and is reported in `while_loops`.
 
     Returns:
-      {"total", "dot", "elementwise", "while_loops"}.
+      {"total", "dot", "elementwise", "while_loops", "while_trips"}.
     """
     closed = jax.make_jaxpr(fn)(*args)
-    totals = {"dot": 0.0, "elementwise": 0.0, "while_loops": 0}
+    totals = {"dot": 0.0, "elementwise": 0.0, "while_loops": 0, "while_trips": while_trips}
     _count(closed.jaxpr, totals, 1.0)
     totals["total"] = totals["dot"] + totals["elementwise"]
     return totals
@@ -543,11 +544,22 @@ def measure_train(bench: Bench) -> dict[str, Any]:
             return metrics
         return call
 
+    def update_rounds(params, batch, key) -> float:
+        """Mean route-update rounds per decision (the trip count of the sampled rollout's
+        while loops, `rollout._batch_route_updates`) of the rollout with this key."""
+        rolled = jax.device_get(jax.jit(
+            lambda p, b, k: rollout_lib.rollout(agent, p, cfg.rollout, sp, b, k, Mode.SAMPLE))(params, batch, key))
+        hops = np.where(rolled.active, rolled.route_hops, 0)[:, :-1]  # the last decision updates nothing
+        rounds = np.minimum(np.maximum(hops - 1, 0), cfg.rollout.num_route_updates).max(axis=0)
+        return float(rounds.sum() / cfg.rollout.max_decisions)
+
     out: dict[str, Any] = {}
     batch = bench.batch(s.train_batch)
     compiled, compile_time = compile_timed(step_fn, fresh_state(), sp, batch)
     t = repeat({"step": chained(compiled, lambda _: batch)}, s)["step"]
-    flops = count_flops(step_fn, fresh_state(), sp, batch)
+    # The first step's rollout key, as `train.train_step` splits it.
+    trips = update_rounds(bench.params, batch, jax.random.split(fresh_state().key)[1])
+    flops = count_flops(step_fn, fresh_state(), sp, batch, while_trips=trips)
     out["step"] = {"batch": s.train_batch, **t, "compile": compile_time, "memory": memory_bytes(compiled),
                    "flops": flops, "xla_cost": xla_cost(compiled), "flops_per_s": flops["total"] / t["median_s"]}
 
@@ -562,7 +574,8 @@ def measure_train(bench: Bench) -> dict[str, Any]:
         fwd, fwd_compile = compile_timed(forward, bench.params, sp, batch, key)
         t = repeat({"forward": lambda: fwd(bench.params, sp, batch, key)}, s)["forward"]
         out["forward"] = {"batch": s.train_batch, **t, "compile": fwd_compile,
-                          "flops": count_flops(forward, bench.params, sp, batch, key)}
+                          "flops": count_flops(forward, bench.params, sp, batch, key,
+                                               while_trips=update_rounds(bench.params, batch, key))}
 
     # A full iteration as the training loop runs it: choose the episodes, assemble and transfer
     # the batch, run the step (the loop fetches the metrics only at log time).
