@@ -127,3 +127,14 @@ def test_quick_bench_runs_end_to_end(shared_data, tmp_path):
     assert results["breakdown"]["pieces"] and results["scaling"]["proxy"] and results["scaling"]["full_graph"]
     assert results["targets"]
     assert len(results["machine"]["load_start"]) == 3 and len(results["machine"]["load_end"]) == 3
+
+
+def test_profile_attributes_op_time_to_both_gnns(tmp_path, capsys):
+    """The profiling tool maps executed XLA ops back to the planner's parts."""
+    from experiments.bench import profile
+
+    result = profile.profile(nodes=16, batch=2, reps=1, out=tmp_path, top=3)
+    assert result["op_ms"] > 0
+    assert {"GNN_L (pooling GNN)", "GNN_P (planning GNN)"} <= set(result["parts_ms"])
+    assert sum(result["parts_ms"].values()) == pytest.approx(result["op_ms"])
+    assert (tmp_path / "planner.hlo.txt").exists() and "GNN_L" in capsys.readouterr().out
