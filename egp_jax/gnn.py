@@ -5,7 +5,8 @@ Both graph kinds the planner uses go through one code path, a weighted edge list
   * the agent's sparse graph (`edges_from_graph`): its padded edge list, each edge weighted by
     the one-hot of its type, so `weight[e, n] = M[src_e, dst_e, n]`;
   * the small dense proxy graph (`fully_connected_edges`): all N'^2 ordered pairs (self pairs
-    included) weighted by the soft connectivity `M̄[n, i, j]`, with the pooled edge features.
+    included) weighted by the soft connectivity `M̄[n, i, j]`, with the pooled edge features;
+    its gathers are broadcasts and its sums reductions (`EdgeList.dense`).
 
 Convention: `M[i, j, n] = 1` means an edge i -> j (i = src, j = dst) of type n, and edge features
 are stored with the edge (`E[i, j]`). The paper's update is, for each node i,
@@ -307,9 +308,10 @@ class GNN(nn.Module):
                 edge_at_dst, edge_at_src = typed_pair([e1], [pair(edge_kernel[:, of_m], edge_kernel[:, of_mt])])
                 bias = weight.astype(dtype) @ jnp.concatenate([edge_bias[of_m], edge_bias[of_mt]], axis=-1)  # [E, 2d]
                 edge_at_dst, edge_at_src = edge_at_dst + bias[:, :d], edge_at_src + bias[:, d:]
-                # On the receiving end (dst for M, src for Mᵀ) and the sending end.
-                kernel_at_dst = pair(receiver[:, of_m], sender[:, of_mt])  # applied to v_dst
-                kernel_at_src = pair(sender[:, of_m], receiver[:, of_mt])  # applied to v_src
+                # v_dst enters the M message (received at dst) as receiver and the Mᵀ message
+                # (received at src) as sender; v_src the other way round.
+                kernel_at_dst = pair(receiver[:, of_m], sender[:, of_mt])
+                kernel_at_src = pair(sender[:, of_m], receiver[:, of_mt])
                 edge_type = jnp.clip(edges.edge_type, 0, num_types - 1)
                 take = lambda x, end: incidence.gather_typed(x, end, edge_type)  # noqa: E731
             else:
