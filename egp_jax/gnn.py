@@ -296,22 +296,21 @@ class GNN(nn.Module):
                 # weight row is one-hot): [at_dst, at_src] = (one_hot(type) ⊗ inputs) @ K, with K
                 # the per-type kernels stacked, gives both ends' pre-activations [E, d] in one
                 # product, computing no other type's.
-                pair = lambda at_dst, at_src: jnp.stack([at_dst, at_src], axis=2)  # noqa: E731  [Din, F, 2, d]
+                def stacked(*pairs):  # P (at_dst, at_src) kernel pairs [Din, F, d] -> K [F P Din, 2d]
+                    k = jnp.stack([jnp.stack(p, axis=2) for p in pairs])  # [P, Din, F, 2, d]
+                    return jnp.transpose(k, (2, 0, 1, 3, 4)).reshape(-1, 2 * d)
 
-                def typed_pair(inputs, kernels):  # inputs: P arrays [E, Din]; kernels: P of [Din, F, 2, d]
+                def typed_pair(inputs, k):  # inputs: P arrays [E, Din] -> at_dst, at_src [E, d]
                     x = jnp.concatenate(inputs, axis=-1).astype(dtype)  # [E, P Din]
-                    x = (weight[:, :, None].astype(dtype) * x[:, None, :]).reshape(num_edges, -1)  # [E, F P Din]
-                    k = jnp.transpose(jnp.stack(kernels), (2, 0, 1, 3, 4)).reshape(x.shape[-1], 2 * d)
-                    y = x @ k
+                    y = (weight[:, :, None].astype(dtype) * x[:, None, :]).reshape(num_edges, -1) @ k
                     return y[:, :d], y[:, d:]
 
-                edge_at_dst, edge_at_src = typed_pair([e1], [pair(edge_kernel[:, of_m], edge_kernel[:, of_mt])])
+                edge_at_dst, edge_at_src = typed_pair([e1], stacked((edge_kernel[:, of_m], edge_kernel[:, of_mt])))
                 bias = weight.astype(dtype) @ jnp.concatenate([edge_bias[of_m], edge_bias[of_mt]], axis=-1)  # [E, 2d]
                 edge_at_dst, edge_at_src = edge_at_dst + bias[:, :d], edge_at_src + bias[:, d:]
                 # v_dst enters the M message (received at dst) as receiver and the Mᵀ message
-                # (received at src) as sender; v_src the other way round.
-                kernel_at_dst = pair(receiver[:, of_m], sender[:, of_mt])
-                kernel_at_src = pair(sender[:, of_m], receiver[:, of_mt])
+                # (received at src) as sender; v_src the other way round. Stacked once for all steps.
+                node_kernel = stacked((receiver[:, of_m], sender[:, of_mt]), (sender[:, of_m], receiver[:, of_mt]))
                 edge_type = jnp.clip(edges.edge_type, 0, num_types - 1)
                 take = lambda x, end: incidence.gather_typed(x, end, edge_type)  # noqa: E731
             else:
@@ -329,7 +328,7 @@ class GNN(nn.Module):
                 if project_on_edges:
                     h_src, h_dst = incidence.gather(h, "src"), incidence.gather(h, "dst")  # [E, d]
                     if typed:
-                        at_dst, at_src = typed_pair([h_dst, h_src], [kernel_at_dst, kernel_at_src])
+                        at_dst, at_src = typed_pair([h_dst, h_src], node_kernel)
                     else:
                         at_dst = project(h_dst, receiver[:, of_m]) + project(h_src, sender[:, of_m])
                         at_src = project(h_src, receiver[:, of_mt]) + project(h_dst, sender[:, of_mt])

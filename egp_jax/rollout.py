@@ -168,11 +168,22 @@ def _select(pred: jax.Array, on_true, on_false):
     return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
 
 
-def _decode(ctx: _Context, state: DecoderState, obs: Observation) -> tuple[DecoderState, DecoderOutput]:
-    return ctx.agent.apply(
-        {"params": ctx.params}, state, ctx.text, ctx.episode.token_mask, candidate_inputs(obs),
-        obs.candidate_mask, method=Agent.decode,
+def _decoder_step(agent: Agent, params: Params, text: jax.Array, token_mask: jax.Array,
+                  state: DecoderState, obs: Observation) -> tuple[DecoderState, DecoderOutput]:
+    return agent.apply(
+        {"params": params}, state, text, token_mask, candidate_inputs(obs), obs.candidate_mask, method=Agent.decode,
     )
+
+
+def _decode(ctx: _Context, state: DecoderState, obs: Observation) -> tuple[DecoderState, DecoderOutput]:
+    return _decoder_step(ctx.agent, ctx.params, ctx.text, ctx.episode.token_mask, state, obs)
+
+
+def _encode_batch(agent: Agent, params: Params, batch: EpisodeBatch) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """[B] instruction encodings: per-token contexts and the decoder's initial h, c."""
+    return jax.vmap(
+        lambda tokens, mask: agent.apply({"params": params}, tokens, mask, method=Agent.encode)
+    )(batch.tokens, batch.token_mask)
 
 
 def _node_embeddings(ctx: _Context, obs: Observation, out: DecoderOutput):
@@ -227,10 +238,7 @@ def _update_decoder(agent: Agent, params: Params, text: jax.Array, token_mask: j
                     sim_params: SimParams, decoder: DecoderState, hop: _Hop) -> DecoderState:
     """One decoder step on an intermediate hop's observation (a no-op unless `hop.update`)."""
     obs = simulator.observe(sim_params, hop.state)
-    updated, _ = agent.apply(
-        {"params": params}, decoder.replace(prev_action=hop.action_feature), text, token_mask,
-        candidate_inputs(obs), obs.candidate_mask, method=Agent.decode,
-    )
+    updated, _ = _decoder_step(agent, params, text, token_mask, decoder.replace(prev_action=hop.action_feature), obs)
     return _select(hop.update, updated, decoder)
 
 
@@ -461,9 +469,7 @@ def _rollout_batch_updates(
 ) -> RolloutOutput:
     """The sampled `rollout`, decisions scanned over the batch (a scan of vmapped decisions is
     the vmapped scan of `rollout_episode`), with the route updates taken out of the vmap."""
-    text, h0, c0 = jax.vmap(
-        lambda tokens, mask: agent.apply({"params": params}, tokens, mask, method=Agent.encode)
-    )(batch.tokens, batch.token_mask)
+    text, h0, c0 = _encode_batch(agent, params, batch)
     carry = jax.vmap(lambda e, h, c, k: start_episode(agent, config, sim_params, e, h, c, k))(batch, h0, c0, keys)
 
     def decide(c, step, episode, episode_text):
@@ -594,9 +600,7 @@ def rollout_stream(
     width = max(1, min(num_slots, num_episodes))
     t_max = config.max_decisions
     keys = jax.random.split(key, num_episodes)  # as `rollout`: one key per episode
-    text, h0, c0 = jax.vmap(
-        lambda tokens, mask: agent.apply({"params": params}, tokens, mask, method=Agent.encode)
-    )(batch.tokens, batch.token_mask)
+    text, h0, c0 = _encode_batch(agent, params, batch)
 
     def take(tree, index):
         return jax.tree.map(lambda x: x[index], tree)
