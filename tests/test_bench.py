@@ -125,6 +125,9 @@ def test_quick_bench_runs_end_to_end(shared_data, tmp_path):
         assert r["agreement_scan"]["same_trajectory"] == 1.0, size  # early exit changes nothing
     assert results["train"]["step"]["flops"]["total"] > 0
     assert results["breakdown"]["pieces"] and results["scaling"]["proxy"] and results["scaling"]["full_graph"]
+    parts = results["scaling"]["proxy"][0]["parts"]
+    assert parts["op_ms"]["GNN_L"] > 0 and parts["op_ms"]["GNN_P"] > 0  # the profiler found both GNNs
+    assert sum(parts["est_ms"].values()) == pytest.approx(1e3 * results["scaling"]["proxy"][0]["median_s"])
     assert results["targets"]
     assert len(results["machine"]["load_start"]) == 3 and len(results["machine"]["load_end"]) == 3
 
@@ -137,4 +140,17 @@ def test_profile_attributes_op_time_to_both_gnns(tmp_path, capsys):
     assert result["op_ms"] > 0
     assert {"GNN_L (pooling GNN)", "GNN_P (planning GNN)"} <= set(result["parts_ms"])
     assert sum(result["parts_ms"].values()) == pytest.approx(result["op_ms"])
-    assert (tmp_path / "planner.hlo.txt").exists() and "GNN_L" in capsys.readouterr().out
+    assert (tmp_path / "program.hlo.txt").exists() and "GNN_L" in capsys.readouterr().out
+
+
+def test_step_profile_splits_a_train_step_into_its_parts(shared_data, tmp_path):
+    """Every part of a (tiny) train step gets op time, forward and backward, and the parts add up."""
+    from experiments.bench import profile
+
+    result = profile.profile_step(batch=2, reps=1, out=tmp_path, top=3, data_dir=shared_data,
+                                  settings=bench_run.quick_settings())
+    parts = result["parts_ms"]
+    assert sum(parts.values()) == pytest.approx(result["op_ms"])
+    for part in ("planner GNN_L", "planner GNN_P", "decoder, decisions", "instruction encoder"):
+        for direction in ("forward", "backward"):
+            assert parts.get(f"{direction:8s} {part}", 0.0) > 0, (direction, part)

@@ -26,9 +26,11 @@ Not jittable (a benchmark driver).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import datetime
 import faulthandler
+import io
 import json
 import math
 import os
@@ -768,8 +770,26 @@ def _planner_graph(a: dict) -> PlannerGraph:
     )
 
 
+def planner_parts(compiled, args) -> dict[str, float]:
+    """One profiled call of a compiled planner step: the op time (both threads, ms) of GNN_L, of
+    GNN_P and of the rest (pooling, unpooling, policy), from `experiments.bench.profile`."""
+    import tempfile
+
+    from experiments.bench import profile as profile_lib  # it imports this module
+
+    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
+        _, by_op = profile_lib.trace_op_times(compiled, args, reps=1, out=pathlib.Path(tmp))
+    parts = {"GNN_L": 0.0, "GNN_P": 0.0, "rest": 0.0}
+    names = {"GNN_L (pooling GNN)": "GNN_L", "GNN_P (planning GNN)": "GNN_P"}
+    for op_name, us in by_op.items():
+        parts[names.get(profile_lib._part(profile_lib._label(op_name)), "rest")] += us / 1e3
+    return parts
+
+
 def measure_scaling(bench: Bench) -> dict[str, Any]:
-    """Planner forward + backward (gradient of a cross-entropy on its logits) against N."""
+    """Planner forward + backward (gradient of a cross-entropy on its logits) against N; for the
+    proxy planner also the op time of its parts (one profiled call): GNN_L reads the whole graph,
+    GNN_P plans on the N' proxies only."""
     s, agent_cfg = bench.settings, bench.cfg.agent
     context_dim = 2 * agent_cfg.hidden_dim
     out: dict[str, Any] = {"batch": s.scaling_batch, "edges_per_node": 2, "proxy": [], "full_graph": []}
@@ -796,6 +816,12 @@ def measure_scaling(bench: Bench) -> dict[str, Any]:
             out[mode].append({"nodes": n, "edges": e, **t, "compile_s": compile_time["total_s"],
                               "memory": memory_bytes(compiled),
                               "flops": count_flops(fn, params, arrays, context)["total"]})
+            if mode == "proxy":
+                parts = planner_parts(compiled, (params, arrays, context))
+                total = sum(parts.values())
+                # Each part's share of the op time, applied to the measured median (wall) time.
+                out[mode][-1]["parts"] = {
+                    "op_ms": parts, "est_ms": {k: v / total * t["median_s"] * 1e3 for k, v in parts.items()}}
     for mode in ("proxy", "full_graph"):
         rows = out[mode]
         if rows:
@@ -803,6 +829,9 @@ def measure_scaling(bench: Bench) -> dict[str, Any]:
             for r in rows:
                 r["time_ratio_to_smallest"] = r["median_s"] / base["median_s"]
                 r["memory_per_node_edge"] = r["memory"]["total"] / (r["nodes"] + r["edges"])
+                if "parts" in r:
+                    r["parts"]["op_ratio_to_smallest"] = {
+                        k: v / base["parts"]["op_ms"][k] for k, v in r["parts"]["op_ms"].items()}
     return out
 
 
@@ -895,6 +924,12 @@ def format_table(results: dict) -> str:
         for r in sc[mode]:
             lines.append(f"  {mode:<42} {r['nodes']:5d} {r['median_s'] * 1e3:8.1f} "
                          f"{r['memory']['total'] / 2 ** 20:7.1f}   {r['time_ratio_to_smallest']:6.2f}")
+    if sc["proxy"] and "parts" in sc["proxy"][0]:
+        lines.append("  proxy planner's parts (share of op time x median ms; op time / at N0):  GNN_L  GNN_P  rest")
+        for r in sc["proxy"]:
+            est, ratio = r["parts"]["est_ms"], r["parts"]["op_ratio_to_smallest"]
+            lines.append(f"    N = {r['nodes']:5d}   " + "  ".join(
+                f"{k} {est[k]:7.1f} ms ({ratio[k]:4.2f}x)" for k in ("GNN_L", "GNN_P", "rest")))
     lines += ["", "targets"]
     for name, t in results["targets"].items():
         value = t["value"]
@@ -910,13 +945,17 @@ def plot_scaling(scaling: dict, path: pathlib.Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax_t, ax_m) = plt.subplots(1, 2, figsize=(10, 4))
-    for mode, style in (("proxy", "o-"), ("full_graph", "s--")):
+    for mode, style, color in (("proxy", "o-", "C0"), ("full_graph", "s--", "C3")):
         rows = scaling[mode]
         if not rows:
             continue
         n = [r["nodes"] for r in rows]
-        ax_t.plot(n, [r["median_s"] * 1e3 for r in rows], style, label=mode)
-        ax_m.plot(n, [r["memory"]["total"] / 2 ** 20 for r in rows], style, label=mode)
+        ax_t.plot(n, [r["median_s"] * 1e3 for r in rows], style, color=color, label=mode)
+        ax_m.plot(n, [r["memory"]["total"] / 2 ** 20 for r in rows], style, color=color, label=mode)
+        if all("parts" in r for r in rows):
+            for part, part_style, part_color in (("GNN_L", "v:", "C1"), ("GNN_P", "^:", "C2")):
+                ax_t.plot(n, [r["parts"]["est_ms"][part] for r in rows], part_style, color=part_color,
+                          label=f"{mode}: its {part} (share of op time)")
     for ax, label in ((ax_t, "forward + backward (ms)"), (ax_m, "compiled memory (MiB)")):
         ax.set_xscale("log", base=2)
         ax.set_yscale("log")
