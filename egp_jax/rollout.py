@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
@@ -69,6 +70,13 @@ class RolloutConfig:
     must scan their decisions (reverse mode needs a fixed trip count) but run each decision's
     route updates in batch-level rounds, only as many as the batch needs, with a hand-written
     VJP (`_batch_route_updates`). Off, every slot is scanned.
+
+    `remat_decisions` rematerialises each sampled decision in the backward pass
+    (`jax.checkpoint`): reverse mode then keeps a decision's inputs only, not its intermediates,
+    and recomputes it. Measured with the `r2r` preset at batch 28 on the 2-core CPU (see
+    experiments/bench/README.md), the train step's compiled temporaries drop ~5x at about the
+    same step time, for ~4 s more compile: worth it where memory bounds the batch (a GPU), off by
+    default because there it buys nothing.
     """
 
     max_decisions: int = 10
@@ -80,6 +88,7 @@ class RolloutConfig:
     max_route_updates: int | None = None
     supervision: Supervision = Supervision.GRAPH_NDTW
     early_exit: bool = True
+    remat_decisions: bool = False
 
     @property
     def capacity(self) -> tuple[int, int]:
@@ -412,6 +421,11 @@ def _fill_after_end(records: DecisionRecord, num_steps: jax.Array, graph: Planne
     return jax.tree.map(lambda r, a: jnp.where(ran.reshape((-1,) + (1,) * a.ndim), r, a[None]), records, after)
 
 
+def _remat(config: RolloutConfig, fn: Callable) -> Callable:
+    """`fn` (a decision), rematerialised in reverse mode if `config.remat_decisions`."""
+    return jax.checkpoint(fn) if config.remat_decisions else fn
+
+
 def rollout_episode(
     agent: Agent, params: Params, config: RolloutConfig, sim_params: SimParams,
     episode: EpisodeBatch, key: jax.Array, mode: Mode,
@@ -421,7 +435,8 @@ def rollout_episode(
     carry = start_episode(agent, config, sim_params, episode, h0, c0, key)
     ctx = _Context(agent, params, config, sim_params, episode, text, mode)
     if not _exits_early(ctx):
-        return jax.lax.scan(lambda c, t: decision_step(ctx, c, t), carry, jnp.arange(config.max_decisions))
+        step_fn = _remat(config, lambda p, c, t: decision_step(ctx._replace(params=p), c, t))
+        return jax.lax.scan(lambda c, t: step_fn(params, c, t), carry, jnp.arange(config.max_decisions))
 
     # Decisions after the end would record `inactive_record`s of the final graph: fill the
     # buffer with those afterwards, and loop only while the episode (under vmap: any) runs.
@@ -472,11 +487,13 @@ def _rollout_batch_updates(
     text, h0, c0 = _encode_batch(agent, params, batch)
     carry = jax.vmap(lambda e, h, c, k: start_episode(agent, config, sim_params, e, h, c, k))(batch, h0, c0, keys)
 
-    def decide(c, step, episode, episode_text):
-        return _decide(_Context(agent, params, config, sim_params, episode, episode_text, Mode.SAMPLE), c, step)
+    def decide(p, c, step, episode, episode_text):
+        return _decide(_Context(agent, p, config, sim_params, episode, episode_text, Mode.SAMPLE), c, step)
+
+    decide_batch = _remat(config, jax.vmap(decide, in_axes=(None, 0, None, 0, 0)))
 
     def step_fn(carry: EpisodeCarry, step: jax.Array):
-        carry, record, pending = jax.vmap(decide, in_axes=(0, None, 0, 0))(carry, step, batch, text)
+        carry, record, pending = decide_batch(params, carry, step, batch, text)
         # After the last decision the decoder state feeds no output: no updates.
         pending = pending._replace(update=pending.update & (step < config.max_decisions - 1))
         decoder = _batch_route_updates(agent, params, text, batch.token_mask, sim_params, carry.decoder, pending)

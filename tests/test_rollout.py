@@ -167,7 +167,10 @@ def test_early_exit_gives_the_same_rollout_as_scanning_every_slot(policy, max_ro
 
 def test_batch_route_updates_give_the_scanned_rollout_and_its_gradient():
     """Training's rollout (the route updates in rounds outside the vmap, with a hand-written
-    VJP) has the outputs, loss and gradient of the rollout that scans every update slot."""
+    VJP) has the outputs, loss and gradient of the rollout that scans every update slot.
+    Rematerialised decisions (`remat_decisions`, here on the reference and on a second fast run)
+    change what reverse mode stores, never what it computes; the compiled temporaries shrink
+    (XLA's memory analysis: deterministic, not a timing)."""
     config = CONFIG
     _, sim_params, agent, _, batch = _setup(PolicyKind.EGP, config)
     params = rollout_lib.init_params(agent, config, sim_params, jax.tree.map(lambda x: x[0], batch), jax.random.key(3))
@@ -177,10 +180,12 @@ def test_batch_route_updates_give_the_scanned_rollout_and_its_gradient():
         def loss(p):
             out = rollout_lib.rollout(agent, p, cfg, sim_params, batch, jax.random.key(5), Mode.SAMPLE)
             return rollout_lib.imitation_loss(out), out
-        return jax.device_get(jax.jit(jax.value_and_grad(loss, has_aux=True))(params))
+        compiled = jax.jit(jax.value_and_grad(loss, has_aux=True)).lower(params).compile()
+        return jax.device_get(compiled(params)), compiled.memory_analysis().temp_size_in_bytes
 
-    (loss, fast), grads = run(config)
-    (loss_ref, full), grads_ref = run(dataclasses.replace(config, early_exit=False))
+    ((loss, fast), grads), temp = run(config)
+    ((loss_remat, _), grads_remat), temp_remat = run(dataclasses.replace(config, remat_decisions=True))
+    ((loss_ref, full), grads_ref), _ = run(dataclasses.replace(config, early_exit=False, remat_decisions=True))
     hops = np.where(full.active, full.route_hops, 0)
     assert (hops > 2).any(), "no jump with several intermediate hops: one round would do"
     for path, a in jax.tree_util.tree_leaves_with_path(fast):
@@ -188,13 +193,15 @@ def test_batch_route_updates_give_the_scanned_rollout_and_its_gradient():
         for key in path:
             b = getattr(b, key.name)
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6, err_msg=jax.tree_util.keystr(path))
-    np.testing.assert_allclose(loss, loss_ref, rtol=1e-6)
     scale = max(float(np.max(np.abs(g))) for g in jax.tree.leaves(grads_ref))
-    for path, g in jax.tree_util.tree_leaves_with_path(grads):
-        ref = grads_ref
-        for key in path:
-            ref = ref[key.key]
-        np.testing.assert_allclose(g, ref, rtol=1e-4, atol=1e-6 * scale, err_msg=jax.tree_util.keystr(path))
+    for name, value, g_tree in (("fast", loss, grads), ("fast, remat", loss_remat, grads_remat)):
+        np.testing.assert_allclose(value, loss_ref, rtol=1e-6, err_msg=name)
+        for path, g in jax.tree_util.tree_leaves_with_path(g_tree):
+            ref = grads_ref
+            for key in path:
+                ref = ref[key.key]
+            np.testing.assert_allclose(g, ref, rtol=1e-4, atol=1e-6 * scale, err_msg=f"{name} {jax.tree_util.keystr(path)}")
+    assert temp_remat < temp, (temp_remat, temp)
 
 
 @pytest.mark.parametrize("policy", [PolicyKind.EGP, PolicyKind.LOCAL], ids=["egp", "local"])
@@ -218,3 +225,4 @@ def test_streamed_rollout_equals_the_batched_one(policy):
                 b = getattr(b, k.name)
             # Other batch shapes round differently (logits of size ~10 agree to ~4e-5).
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4, err_msg=f"{slots} slots: {jax.tree_util.keystr(path)}")
+
