@@ -73,10 +73,10 @@ class RolloutConfig:
 
     `remat_decisions` rematerialises each sampled decision in the backward pass
     (`jax.checkpoint`): reverse mode then keeps a decision's inputs only, not its intermediates,
-    and recomputes it. Measured with the `r2r` preset at batch 28 on the 2-core CPU (see
-    experiments/bench/README.md), the train step's compiled temporaries drop ~5x at about the
-    same step time, for ~4 s more compile: worth it where memory bounds the batch (a GPU), off by
-    default because there it buys nothing.
+    and recomputes it. Measured with the `r2r` preset at batch 28 on the 2-core CPU
+    (`python -m experiments.bench.remat`, experiments/bench/README.md), the train step's compiled
+    temporaries drop 5x (2.89 -> 0.55 GiB) for a step ~8% slower and a compile ~13% longer:
+    worth it where memory bounds the batch (a GPU), off by default because here it does not.
     """
 
     max_decisions: int = 10
