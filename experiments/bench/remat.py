@@ -87,7 +87,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.child:
         print(json.dumps(measure(args.child, args.batch[0], args.reps, pathlib.Path(args.data))))
         return 0
-    runs = []
+    machine, runs = bench_run.machine_info(), []  # the date and load at the start
     for batch_size in args.batch:
         for variant in ("plain", "remat", "remat", "plain"):
             runs.append(_child(variant, batch_size, args.reps, args.data))
@@ -95,7 +95,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"batch {batch_size} {variant:5s}: compile {r['compile']['compile_s']:.1f} s, "
                   f"temp {r['memory']['temp'] / 2**30:.2f} GiB, step median {r['median_s']:.2f} s "
                   f"(min {r['min_s']:.2f}, loss {r['loss']:.4f})", flush=True)
-    result = {"machine": bench_run.machine_info(), "reps": args.reps, "runs": runs, "summary": summarise(runs)}
+    machine["load_end"] = bench_run.machine_info()["load_start"]
+    result = {"machine": machine, "reps": args.reps, "runs": runs, "summary": summarise(runs)}
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1))

@@ -350,17 +350,24 @@ def check_flop_counting() -> dict[str, Any]:
 # Sections
 
 
+# CPU features that change matmul speed several-fold; hosts of one name differ in them.
+_CPU_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16")
+
+
 def machine_info() -> dict[str, Any]:
-    cpu = "unknown"
+    cpu, flags = "unknown", []
     try:
         for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
+            if line.startswith("model name") and cpu == "unknown":
                 cpu = line.split(":", 1)[1].strip()
+            elif line.startswith("flags"):
+                present = set(line.split(":", 1)[1].split())
+                flags = [f for f in _CPU_FLAGS if f in present]
                 break
     except OSError:
         pass
     return {
-        "cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
+        "cpu": cpu, "cpu_flags": flags, "cores": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
         "jax": jax.__version__, "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
         "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"), "load_start": os.getloadavg(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
