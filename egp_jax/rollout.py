@@ -435,8 +435,8 @@ def rollout_episode(
     carry = start_episode(agent, config, sim_params, episode, h0, c0, key)
     ctx = _Context(agent, params, config, sim_params, episode, text, mode)
     if not _exits_early(ctx):
-        step_fn = _remat(config, lambda p, c, t: decision_step(ctx._replace(params=p), c, t))
-        return jax.lax.scan(lambda c, t: step_fn(params, c, t), carry, jnp.arange(config.max_decisions))
+        step_fn = _remat(config, lambda c, t: decision_step(ctx, c, t))
+        return jax.lax.scan(step_fn, carry, jnp.arange(config.max_decisions))
 
     # Decisions after the end would record `inactive_record`s of the final graph: fill the
     # buffer with those afterwards, and loop only while the episode (under vmap: any) runs.
@@ -487,13 +487,13 @@ def _rollout_batch_updates(
     text, h0, c0 = _encode_batch(agent, params, batch)
     carry = jax.vmap(lambda e, h, c, k: start_episode(agent, config, sim_params, e, h, c, k))(batch, h0, c0, keys)
 
-    def decide(p, c, step, episode, episode_text):
-        return _decide(_Context(agent, p, config, sim_params, episode, episode_text, Mode.SAMPLE), c, step)
+    def decide(c, step, episode, episode_text):
+        return _decide(_Context(agent, params, config, sim_params, episode, episode_text, Mode.SAMPLE), c, step)
 
-    decide_batch = _remat(config, jax.vmap(decide, in_axes=(None, 0, None, 0, 0)))
+    decide_batch = _remat(config, jax.vmap(decide, in_axes=(0, None, 0, 0)))
 
     def step_fn(carry: EpisodeCarry, step: jax.Array):
-        carry, record, pending = decide_batch(params, carry, step, batch, text)
+        carry, record, pending = decide_batch(carry, step, batch, text)
         # After the last decision the decoder state feeds no output: no updates.
         pending = pending._replace(update=pending.update & (step < config.max_decisions - 1))
         decoder = _batch_route_updates(agent, params, text, batch.token_mask, sim_params, carry.decoder, pending)

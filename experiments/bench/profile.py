@@ -172,9 +172,7 @@ def profile_step(batch: int, reps: int, out: pathlib.Path, top: int, data_dir: p
     """One train step of the benchmark's configuration (default: the `r2r` preset, as `make bench`)."""
     setup = bench.setup(settings or bench.full_settings(), data_dir)
     optimizer = train_lib.make_optimizer(setup.cfg.optim)
-    state = train_lib.TrainState(step=jnp.zeros((), jnp.int32), params=setup.params,
-                                 opt_state=optimizer.init(setup.params), key=jax.random.key(2))
-    args = (state, setup.dataset.sim_params, setup.batch(batch))
+    args = (setup.train_state(optimizer), setup.dataset.sim_params, setup.batch(batch))
     compiled = jax.jit(train_lib.make_train_step(setup.agent, setup.cfg.rollout, setup.cfg.optim)).lower(*args).compile()
     wall, by_op = trace_op_times(compiled, args, reps, out)
     by_part: collections.Counter = collections.Counter()

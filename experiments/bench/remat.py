@@ -25,7 +25,6 @@ import time
 from collections.abc import Sequence
 
 import jax
-import jax.numpy as jnp
 
 from egp_jax import train as train_lib
 from experiments.bench import run as bench_run
@@ -39,8 +38,7 @@ def measure(variant: str, batch_size: int, reps: int, data_dir: pathlib.Path) ->
     rollout = dataclasses.replace(bench.cfg.rollout, remat_decisions=variant == "remat")
     optimizer = train_lib.make_optimizer(bench.cfg.optim)
     step_fn = train_lib.make_train_step(bench.agent, rollout, bench.cfg.optim)
-    state = train_lib.TrainState(step=jnp.zeros((), jnp.int32), params=bench.params,
-                                 opt_state=optimizer.init(bench.params), key=jax.random.key(2))
+    state = bench.train_state(optimizer)
     sim_params, batch = bench.dataset.sim_params, bench.batch(batch_size)
     compiled, compile_time = bench_run.compile_timed(step_fn, state, sim_params, batch)
     times = []

@@ -403,6 +403,11 @@ class Bench:
         rng = np.random.default_rng(seed)
         return self.episodes.batch(np.sort(rng.choice(len(self.episodes), size=size, replace=False)))
 
+    def train_state(self, optimizer) -> train_lib.TrainState:
+        """A fresh train state at the bench's parameters (the same key every time)."""
+        return train_lib.TrainState(step=jnp.zeros((), jnp.int32), params=self.params,
+                                    opt_state=optimizer.init(self.params), key=jax.random.key(2))
+
 
 def setup(settings: BenchSettings, data_dir: pathlib.Path) -> Bench:
     cfg = settings.config
@@ -540,12 +545,8 @@ def measure_train(bench: Bench) -> dict[str, Any]:
     optimizer = train_lib.make_optimizer(cfg.optim)
     step_fn = train_lib.make_train_step(agent, cfg.rollout, cfg.optim)
 
-    def fresh_state():
-        return train_lib.TrainState(step=jnp.zeros((), jnp.int32), params=bench.params,
-                                    opt_state=optimizer.init(bench.params), key=jax.random.key(2))
-
     def chained(compiled, next_batch):  # one step after another, as the training loop runs them
-        holder = {"state": fresh_state(), "step": 0}
+        holder = {"state": bench.train_state(optimizer), "step": 0}
 
         def call():
             holder["state"], metrics = compiled(holder["state"], sp, next_batch(holder["step"]))
@@ -564,11 +565,11 @@ def measure_train(bench: Bench) -> dict[str, Any]:
 
     out: dict[str, Any] = {}
     batch = bench.batch(s.train_batch)
-    compiled, compile_time = compile_timed(step_fn, fresh_state(), sp, batch)
+    compiled, compile_time = compile_timed(step_fn, bench.train_state(optimizer), sp, batch)
     t = repeat({"step": chained(compiled, lambda _: batch)}, s)["step"]
     # The first step's rollout key, as `train.train_step` splits it.
-    trips = update_rounds(bench.params, batch, jax.random.split(fresh_state().key)[1])
-    flops = count_flops(step_fn, fresh_state(), sp, batch, while_trips=trips)
+    trips = update_rounds(bench.params, batch, jax.random.split(bench.train_state(optimizer).key)[1])
+    flops = count_flops(step_fn, bench.train_state(optimizer), sp, batch, while_trips=trips)
     out["step"] = {"batch": s.train_batch, **t, "compile": compile_time, "memory": memory_bytes(compiled),
                    "flops": flops, "xla_cost": xla_cost(compiled), "flops_per_s": flops["total"] / t["median_s"]}
 
@@ -596,7 +597,7 @@ def measure_train(bench: Bench) -> dict[str, Any]:
     if s.iteration_batch == s.train_batch:
         it_compiled, it_compile = compiled, compile_time  # the same program
     else:
-        it_compiled, it_compile = compile_timed(step_fn, fresh_state(), sp, iteration_batch(0))
+        it_compiled, it_compile = compile_timed(step_fn, bench.train_state(optimizer), sp, iteration_batch(0))
     t = repeat({"iteration": chained(it_compiled, iteration_batch)}, s)["iteration"]
     out["iteration"] = {"batch": s.iteration_batch, **t, "compile": it_compile}
     return out
