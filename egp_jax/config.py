@@ -86,6 +86,21 @@ def to_dict(config: Config) -> dict:
     return _encode(config)
 
 
+def flatten(config: Config) -> dict[str, Any]:
+    """Every field as `{"a.b.c": value}` (the JSON form's leaves, keyed by dotted path)."""
+    out: dict[str, Any] = {}
+
+    def walk(node: Any, prefix: str) -> None:
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(v, f"{prefix}{k}.")
+        else:
+            out[prefix[:-1]] = node
+
+    walk(to_dict(config), "")
+    return out
+
+
 def to_json(config: Config) -> str:
     return json.dumps(to_dict(config), indent=2, sort_keys=True)
 
@@ -178,5 +193,5 @@ def override(config: Config, assignments: list[str]) -> Config:
 
 __all__ = [
     "ACTIVATIONS", "AgentConfig", "Config", "DataConfig", "OptimConfig", "PlannerConfig", "PolicyKind",
-    "PoolNorm", "RolloutConfig", "Supervision", "from_dict", "from_json", "override", "to_dict", "to_json",
+    "PoolNorm", "RolloutConfig", "Supervision", "flatten", "from_dict", "from_json", "override", "to_dict", "to_json",
 ]

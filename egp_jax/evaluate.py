@@ -23,7 +23,7 @@ import numpy as np
 import tqdm
 
 from egp_jax import metrics as metrics_lib
-from egp_jax import parallel, reference_agents, rollout
+from egp_jax import parallel, reference_agents, rollout, runs
 from egp_jax import trajectory as trajectory_lib
 from egp_jax.agent import Agent
 from egp_jax.data import DataConfig, Dataset, load_dataset
@@ -213,6 +213,24 @@ def stream_slots(batch_size: int, mesh: jax.sharding.Mesh | None) -> int | None:
     return max(1, batch_size // EPISODES_PER_SLOT)
 
 
+def decision_statistics(out: rollout.RolloutOutput) -> dict[str, jax.Array]:
+    """Per episode [B]: how the agent used its global action space (jittable).
+
+    `moves`: decisions that did not STOP; `jumps`: moves of more than one hop (a graph jump to
+    a node not adjacent to the agent); `backtracks`: moves to a node that entered the graph at
+    an earlier decision (an option passed up before, or, for the local agent, a visited
+    neighbour); `jumped`: the episode made at least one jump.
+    """
+    moves = out.active & ~out.stop
+    steps = jnp.arange(out.active.shape[1], dtype=jnp.int32)
+    jumps = moves & (out.route_hops > 1)
+    count = lambda x: jnp.sum(x.astype(jnp.int32), axis=1)  # noqa: E731
+    return {
+        "moves": count(moves), "jumps": count(jumps), "backtracks": count(moves & (out.action_added < steps)),
+        "jumped": jnp.any(jumps, axis=1),
+    }
+
+
 @functools.lru_cache(maxsize=None)
 def _model_rollout(agent: Agent, rollout_config: RolloutConfig, num_slots: int | None):
     """One function object per (agent, rollout config, slots), so that jit caches hit across calls."""
@@ -228,6 +246,7 @@ def _model_rollout(agent: Agent, rollout_config: RolloutConfig, num_slots: int |
             "invalid_steps": out.num_invalid_steps,
             "decisions": jnp.sum(out.active.astype(jnp.int32), axis=1),
             "graph_nodes": jnp.max(out.num_nodes, axis=1),
+            **decision_statistics(out),
         }
         return out.trajectory, stats
 
@@ -237,8 +256,9 @@ def _model_rollout(agent: Agent, rollout_config: RolloutConfig, num_slots: int |
 def model_rollout_fn(agent: Agent, rollout_config: RolloutConfig, params: Any, num_slots: int | None = None) -> RolloutFn:
     """A trained agent's greedy (`Mode.ARGMAX`) rollout as a `RolloutFn` for `evaluate_split`.
 
-    Its statistics: `graph_overflow` and `stopped` (counted), `invalid_steps`, `decisions` and
-    `graph_nodes` (averaged) per episode. `params` are traced, not compiled in. With
+    Its statistics: `graph_overflow`, `stopped` and `jumped` (counted), `invalid_steps`,
+    `decisions`, `graph_nodes`, `moves`, `jumps` and `backtracks` (averaged) per episode
+    (`decision_statistics`). `params` are traced, not compiled in. With
     `num_slots`, each batch is streamed through that many slots (`rollout.rollout_stream`: the
     same results, less work when episodes end at different decisions; see `stream_slots`).
     """
@@ -271,13 +291,13 @@ def evaluate_run(
 
     run_dir = pathlib.Path(run_dir)
     if splits is None:
-        splits = list(train.read_run_config(run_dir).data.eval_splits)
+        splits = list(runs.read_run_config(run_dir).data.eval_splits)
     elif isinstance(splits, str):
         splits = [splits]
     run = train.load_run(run_dir, list(splits), checkpoint=checkpoint, devices=devices)
     cfg = run.config
     fn = model_rollout_fn(run.agent, cfg.rollout, run.train_state.params, stream_slots(cfg.eval_batch_size, run.mesh))
-    key = jax.random.fold_in(jax.random.key(cfg.seed), 1)
+    key = train.eval_key(cfg)
     out = pathlib.Path(out_dir) if out_dir is not None else run_dir / "eval"
     summaries = {}
     for split in splits:

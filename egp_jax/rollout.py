@@ -124,6 +124,7 @@ class DecisionRecord:
     stop: jax.Array  # [] bool the action was STOP
     num_nodes: jax.Array  # [] int32 graph nodes after expansion
     route_hops: jax.Array  # [] int32 hops walked for this action
+    action_added: jax.Array  # [] int32 decision at which the chosen node entered the graph (earlier: a backtrack)
 
 
 class EpisodeCarry(NamedTuple):
@@ -150,6 +151,7 @@ class RolloutOutput:
     stop: jax.Array  # [B, T] bool
     num_nodes: jax.Array  # [B, T] int32
     route_hops: jax.Array  # [B, T] int32
+    action_added: jax.Array  # [B, T] int32 decision at which the chosen node entered the graph
     graph_overflow: jax.Array  # [B] bool
     num_dropped: jax.Array  # [B] int32 graph nodes/edges that did not fit
     stopped: jax.Array  # [B] bool ended by STOP (not by running out of decisions)
@@ -375,6 +377,7 @@ def _decide(ctx: _Context, carry: EpisodeCarry, step: jax.Array) -> tuple[Episod
         logits=logits, action_mask=action_mask, action=action, target=target, active=active,
         stop=stop & active, num_nodes=jnp.sum(graph.node_mask.astype(jnp.int32)),
         route_hops=jnp.where(stop | ~active, 0, jnp.sum(route_masks[action].astype(jnp.int32))),
+        action_added=graph.step_added[action],
     )
     record = _select(active, record, inactive_record(carry.graph))
     return _select(active, new, carry._replace(key=key)), record, pending
@@ -387,6 +390,7 @@ def inactive_record(graph: PlannerGraph) -> DecisionRecord:
         logits=jnp.full((n,), NEG), action_mask=jnp.zeros((n,), bool), action=graph.current,
         target=graph.current, active=jnp.zeros((), bool), stop=jnp.zeros((), bool),
         num_nodes=jnp.sum(graph.node_mask.astype(jnp.int32)), route_hops=jnp.zeros((), jnp.int32),
+        action_added=graph.step_added[graph.current],
     )
 
 
@@ -574,7 +578,7 @@ def _output(carry: EpisodeCarry, records: DecisionRecord) -> RolloutOutput:
     return RolloutOutput(
         trajectory=carry.trajectory, logits=records.logits, action_mask=records.action_mask,
         action=records.action, target=records.target, active=records.active, stop=records.stop,
-        num_nodes=records.num_nodes, route_hops=records.route_hops,
+        num_nodes=records.num_nodes, route_hops=records.route_hops, action_added=records.action_added,
         graph_overflow=carry.graph.overflow, num_dropped=carry.graph.num_dropped,
         stopped=jnp.any(records.stop, axis=1), num_invalid_steps=carry.sim_state.num_invalid_steps,
     )

@@ -41,6 +41,7 @@ from flax import struct
 from egp_jax import checkpoint as checkpoint_lib
 from egp_jax import config as config_lib
 from egp_jax import evaluate, parallel, rollout
+from egp_jax.runs import CONFIG_FILE, CURVES_FILE, METRICS_FILE, read_events, read_run_config
 from egp_jax.agent import Agent
 from egp_jax.config import Config, OptimConfig
 from egp_jax.data import Dataset, load_dataset
@@ -50,9 +51,6 @@ from egp_jax.rollout import Mode, RolloutConfig
 from egp_jax.world import SimParams
 
 Params = Any
-CONFIG_FILE = "config.json"
-METRICS_FILE = "metrics.jsonl"
-CURVES_FILE = "learning_curves.png"
 BEST_SPLIT = "val_unseen"  # the best checkpoint is chosen by this split's SPL when it is evaluated
 # Fields that may change when a run is resumed: the schedule and the hardware, not the model,
 # the data or the optimisation, which would make the resumed run a different run.
@@ -257,41 +255,15 @@ def effective_config(cfg: Config, dataset: Dataset) -> Config:
     return dataclasses.replace(cfg, agent=dataclasses.replace(cfg.agent, vocab_size=len(dataset.vocab)))
 
 
-def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(tree, dict):
-        out: dict[str, Any] = {}
-        for k, v in tree.items():
-            out.update(_flatten(v, f"{prefix}{k}."))
-        return out
-    return {prefix[:-1]: tree}
-
-
 def config_differences(old: Config, new: Config) -> list[str]:
     """Dotted names of the fields whose values differ."""
-    a, b = _flatten(config_lib.to_dict(old)), _flatten(config_lib.to_dict(new))
+    a, b = config_lib.flatten(old), config_lib.flatten(new)
     return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
 
 
-def read_run_config(run_dir: str | pathlib.Path) -> Config:
-    path = pathlib.Path(run_dir) / CONFIG_FILE
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: not a run folder (no {CONFIG_FILE})")
-    try:
-        return config_lib.from_json(path.read_text())
-    except ValueError as err:
-        raise ValueError(f"{path}: {err}") from err
-
-
-def _read_events(path: pathlib.Path) -> list[dict]:
-    if not path.is_file():
-        return []
-    events = []
-    for line in path.read_text().splitlines():
-        try:
-            events.append(json.loads(line))
-        except json.JSONDecodeError:
-            break  # a line cut by a kill: what follows it was never written completely
-    return events
+def eval_key(cfg: Config) -> jax.Array:
+    """The key of a run's evaluations (the same at every evaluation, so they are comparable)."""
+    return jax.random.fold_in(jax.random.key(cfg.seed), 1)
 
 
 def _best_score_split(cfg: Config) -> str:
@@ -464,7 +436,7 @@ def train(
     agent = make_agent(cfg)
     train_state = fresh_train_state(cfg, dataset, mesh)
     sim_params = parallel.replicate(dataset.sim_params, mesh)
-    eval_key = jax.random.fold_in(jax.random.key(cfg.seed), 1)
+    key = eval_key(cfg)
     score_split = _best_score_split(cfg)
 
     events_path = run_dir / METRICS_FILE
@@ -483,7 +455,7 @@ def train(
                 best = {"step": step, "score": float(info["score"]), "split": score_split}
                 break
     # The log replays from the restored step: events after it belong to the lost part of the run.
-    kept = [e for e in _read_events(events_path) if e["step"] <= start]
+    kept = [e for e in read_events(events_path) if e["step"] <= start]
     events_path.write_text("".join(json.dumps(e, sort_keys=True) + "\n" for e in kept))
 
     step_fn = make_train_step(agent, cfg.rollout, cfg.optim, mesh)
@@ -520,7 +492,7 @@ def train(
                 window = _Window()
             if done % cfg.eval_every == 0 or done == cfg.num_iterations:
                 since = time.perf_counter()
-                last_results = _evaluate(agent, cfg, train_state, dataset, mesh, eval_key)
+                last_results = _evaluate(agent, cfg, train_state, dataset, mesh, key)
                 log(_eval_event(done, time.perf_counter() - t0, last_results))
                 s = last_results[score_split].summary
                 postfix.update(SR=f"{100 * s['success_rate']:.1f}", SPL=f"{100 * s['spl']:.1f}")
@@ -539,11 +511,11 @@ def train(
     train_seconds = time.perf_counter() - t0
 
     if last_results is None:  # resumed at the end: evaluate what was restored
-        last_results = _evaluate(agent, cfg, train_state, dataset, mesh, eval_key)
+        last_results = _evaluate(agent, cfg, train_state, dataset, mesh, key)
     files = {}
     for split, result in last_results.items():
         files[split] = evaluate.write_result(result, run_dir / "eval", "final")
-    reference = _reference_results(cfg, dataset, eval_key)
+    reference = _reference_results(cfg, dataset, key)
     from egp_jax import viz  # matplotlib is imported only to draw
 
     viz.plot_learning_curves(events_path, run_dir / CURVES_FILE)
@@ -552,7 +524,7 @@ def train(
     print(f"\n{cfg.name}: step {int(train_state.step)}, best {score_split} SPL {best['score']:.3f} at step {best['step']}")
     print(evaluate.format_table(table))
     steps_run = cfg.num_iterations - start
-    train_events = [e for e in _read_events(events_path) if e.get("event") == "train"]
+    train_events = [e for e in read_events(events_path) if e.get("event") == "train"]
     return {
         "run_dir": str(run_dir),
         "step": int(train_state.step),

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 import pathlib
 import re
@@ -31,7 +30,7 @@ import jax  # noqa: E402  (after the backend choice)
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from egp_jax import rollout, train  # noqa: E402
+from egp_jax import rollout, runs, train  # noqa: E402
 from egp_jax.agent import Agent  # noqa: E402
 from egp_jax.episodes import EpisodeBatch  # noqa: E402
 from egp_jax.rollout import Mode, RolloutConfig  # noqa: E402
@@ -262,12 +261,7 @@ def visualize_run(
 
 def plot_learning_curves(events_path: str | pathlib.Path, out_path: str | pathlib.Path) -> pathlib.Path:
     """Loss and validation SR / SPL against the step, from a run's `metrics.jsonl`."""
-    events = []
-    for line in pathlib.Path(events_path).read_text().splitlines():
-        try:
-            events.append(json.loads(line))
-        except json.JSONDecodeError:
-            break
+    events = runs.read_events(events_path)
     train_events = [e for e in events if e.get("event") == "train"]
     eval_events = [e for e in events if e.get("event") == "eval"]
     fig, (ax_loss, ax_eval) = plt.subplots(1, 2, figsize=(10, 3.6))

@@ -434,7 +434,7 @@ class HostLoopRollout:
 
         out_logits = np.full((bsz, t_max, n), NEG, np.float32)
         out_mask = np.zeros((bsz, t_max, n), bool)
-        out = {k: np.zeros((bsz, t_max), np.int32) for k in ("action", "target", "num_nodes", "route_hops")}
+        out = {k: np.zeros((bsz, t_max), np.int32) for k in ("action", "target", "num_nodes", "route_hops", "action_added")}
         out_active = np.zeros((bsz, t_max), bool)
         out_stop = np.zeros((bsz, t_max), bool)
 
@@ -466,6 +466,7 @@ class HostLoopRollout:
                 out["num_nodes"][b, step] = g.num_nodes
                 action = int(np.argmax(logits[b]))
                 out["action"][b, step] = action
+                out["action_added"][b, step] = arrays.step_added[b, action]
                 distance, parent, depth = g.shortest_routes()
                 if targets:
                     out["target"][b, step] = self._target(ep, b, g, action_mask[b], distance, parent, depth, dtw[b])
@@ -484,7 +485,7 @@ class HostLoopRollout:
         return RolloutOutput(
             trajectory=trajectory, logits=out_logits, action_mask=out_mask, action=out["action"],
             target=out["target"], active=out_active, stop=out_stop, num_nodes=out["num_nodes"],
-            route_hops=out["route_hops"], graph_overflow=arrays.num_dropped > 0, num_dropped=arrays.num_dropped.copy(),
+            route_hops=out["route_hops"], action_added=out["action_added"], graph_overflow=arrays.num_dropped > 0, num_dropped=arrays.num_dropped.copy(),
             stopped=stopped, num_invalid_steps=num_invalid,
         )
 

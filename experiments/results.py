@@ -1,0 +1,731 @@
+"""Result tables: train every row of a table over seeds, to convergence, and compare them.
+
+    python -m experiments.results main                 # train what is missing, then report
+    python -m experiments.results main --only synth    # one row
+    python -m experiments.results main --report        # rebuild the report from the records
+
+A table (`TABLES`) is a list of rows on one dataset: reference agents (evaluated per seed) and
+trained presets (`experiments.configs`, with overrides). For each trained row and seed the
+runner trains into `runs/results/<table>/<row>/seed<s>` and extends the run until it has
+converged: the best validation SPL on the table's score split (val_unseen) lies in the first
+three quarters of the evaluations so far (`converged`), growing the budget by `Budget.growth`
+up to `Budget.max_iterations`. It then restores the best checkpoint, evaluates it on the
+table's whole splits (greedy; submission files in the run's `eval/`) and records the result.
+
+Records are written as soon as a row's seed finishes, both under `runs/results/<table>/` and
+under `docs/results/<table>/results.json` (`--record`), which is committed: a row recorded there
+with the same config fingerprint is done and is never retrained, so a table survives being cut
+off (unfinished runs resume from their newest checkpoint) and a fresh clone without `runs/`.
+
+The report (`table.md`, `<table>.png`, `<table>_curves.png` beside the records) gives each
+table twice, with mean and standard deviation over seeds:
+
+* at convergence: every agent's best checkpoint;
+* at equal training time: each agent's best evaluation within the training time the fastest
+  converging agent needed, where training time is iterations times the agent's step time
+  measured side by side in one process on this machine (`measure_step_times`), so the
+  comparison does not depend on what else the machine ran during the long runs.
+
+A difference between two rows is called a difference only when it exceeds twice the larger of
+their seeds' standard deviations; otherwise the report says "no measurable difference".
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import hashlib
+import json
+import math
+import os
+import pathlib
+import platform
+import sys
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+from egp_jax import config as config_lib
+from egp_jax import evaluate, runs, train
+from egp_jax.config import Config
+from experiments import configs
+
+SCORE_SPLIT = "val_unseen"
+CONVERGED_FRACTION = 0.75  # the best evaluation must lie in this first fraction of the run
+METRICS = [("TL", "trajectory_length", 1.0), ("NE", "nav_error", 1.0), ("SR", "success_rate", 100.0),
+           ("OSR", "oracle_success_rate", 100.0), ("SPL", "spl", 100.0), ("nDTW", "ndtw", 100.0),
+           ("SDTW", "sdtw", 100.0), ("CLS", "cls", 100.0)]
+RECORD_VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Budget:
+    """Training iterations of a row: a first budget, grown until convergence, up to a cap."""
+
+    iterations: int
+    max_iterations: int
+    growth: float = 1.5
+
+
+@dataclasses.dataclass(frozen=True)
+class Row:
+    """One row of a table: a trained preset (`config`) or a reference agent (`reference`)."""
+
+    name: str  # run folder name and key in the records
+    label: str  # shown in the tables
+    config: str | None = None
+    overrides: tuple[str, ...] = ()
+    reference: str | None = None  # "random", ...
+    seeds: int = 3
+    budget: Budget | None = None
+
+    @property
+    def trained(self) -> bool:
+        return self.config is not None
+
+
+@dataclasses.dataclass(frozen=True)
+class Table:
+    name: str
+    title: str
+    rows: tuple[Row, ...]
+    baseline: str  # the row the others are compared with
+    splits: tuple[str, ...] = ("val_seen", "val_unseen")
+    data_dir: str | None = None  # overrides every row's data.data_dir
+    overrides: tuple[str, ...] = ()  # applied to every trained row
+    metrics: tuple[str, ...] = ("TL", "NE", "SR", "OSR", "SPL", "nDTW")
+    data_note: str = ""
+
+    def row(self, name: str) -> Row:
+        for r in self.rows:
+            if r.name == name:
+                return r
+        raise ValueError(f"table {self.name!r} has no row {name!r}; rows: {', '.join(r.name for r in self.rows)}")
+
+
+TABLES: dict[str, Table] = {
+    "main": Table(
+        name="main",
+        title="EGP against the local baseline on the embedded benchmark",
+        rows=(
+            Row("random", "random agent", reference="random"),
+            Row("synth_local", "local baseline (synth_local)", config="synth_local", budget=Budget(4000, 16000)),
+            Row("synth", "EGP (synth)", config="synth", budget=Budget(3000, 9000)),
+        ),
+        baseline="synth_local",
+        data_note="the embedded benchmark, `data/synth` (generated with seed 0, size default)",
+    ),
+    # The runner's own test table (tests/test_results.py): two rows, one seed, a few steps.
+    "tiny": Table(
+        name="tiny",
+        title="runner check on the tiny preset",
+        rows=(
+            Row("random", "random agent", reference="random", seeds=1),
+            Row("tiny", "EGP (tiny)", config="tiny", seeds=1, budget=Budget(8, 8)),
+        ),
+        baseline="random",
+        data_note="`data/synth_small`",
+    ),
+}
+
+
+def get_table(name: str) -> Table:
+    """The table called `name`. Raises ValueError listing the valid names."""
+    try:
+        return TABLES[name]
+    except KeyError:
+        raise ValueError(f"unknown table {name!r}; valid: {', '.join(sorted(TABLES))}") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# Configs, fingerprints and records
+
+
+def row_config(table: Table, row: Row, seed: int, data_dir: str | None = None) -> Config:
+    """The config a trained row's seed runs: its preset, the table's and the row's overrides,
+    the seed and the data folder."""
+    cfg = configs.get(row.config)
+    sets = [*table.overrides, *row.overrides, f"seed={seed}"]
+    data = data_dir or table.data_dir
+    if data is not None:
+        sets.append(f"data.data_dir={data}")
+    return config_lib.override(cfg, sets)
+
+
+def fingerprint(cfg: Config) -> str:
+    """A short hash of what makes a run this run: every config field except those a resumed run
+    may change (the schedule and the hardware, `train.RESUMABLE_CHANGES`) and the data folder's
+    path (the same data may sit elsewhere on another machine)."""
+    flat = config_lib.flatten(cfg)
+    skip = (*train.RESUMABLE_CHANGES, "data.data_dir", "agent.vocab_size")
+    kept = {k: v for k, v in flat.items() if not any(k == f or k.startswith(f + ".") for f in skip)}
+    return hashlib.sha256(json.dumps(kept, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def row_fingerprint(table: Table, row: Row, seed: int, data_dir: str | None) -> str:
+    return fingerprint(row_config(table, row, seed, data_dir)) if row.trained else f"reference-{row.reference}"
+
+
+def machine() -> dict[str, Any]:
+    cpu = "unknown"
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()}
+
+
+def _now() -> str:
+    return datetime.datetime.now().astimezone().isoformat(timespec="seconds")
+
+
+class Records:
+    """A table's records: `{"table", "version", "seeds": {"<row>/seed<s>": record}, "step_seconds", ...}`,
+    kept identical in every file of `paths` (each written atomically)."""
+
+    def __init__(self, table: Table, paths: list[pathlib.Path]):
+        self.table, self.paths = table, paths
+        self.data: dict[str, Any] = {"table": table.name, "version": RECORD_VERSION, "seeds": {}}
+        for path in paths:  # the first file that exists wins; the committed record comes first
+            if path.is_file():
+                loaded = json.loads(path.read_text())
+                if loaded.get("table") != table.name:
+                    raise ValueError(f"{path}: holds table {loaded.get('table')!r}, not {table.name!r}")
+                self.data = loaded
+                break
+
+    def get(self, row: Row, seed: int, fp: str | None) -> dict | None:
+        rec = self.data["seeds"].get(f"{row.name}/seed{seed}")
+        if rec is None or (fp is not None and rec.get("fingerprint") != fp):
+            return None
+        return rec
+
+    def put(self, row: Row, seed: int, record: dict) -> None:
+        self.data["seeds"][f"{row.name}/seed{seed}"] = record
+        self.save()
+
+    def save(self) -> None:
+        text = json.dumps(self.data, indent=1, sort_keys=True) + "\n"
+        for path in self.paths:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".json.tmp")
+            tmp.write_text(text)
+            tmp.replace(path)
+
+
+# ---------------------------------------------------------------------------------------------
+# One seed of one row
+
+
+def eval_curve(events: list[dict]) -> list[dict]:
+    """Every evaluation of a run: step, cumulative training seconds and each split's summary."""
+    seconds = runs.training_seconds(events)
+    logged = sorted(seconds)
+    out = []
+    for e in events:
+        if e.get("event") != "eval":
+            continue
+        before = [s for s in logged if s <= e["step"]]
+        out.append({"step": e["step"], "train_s": seconds[before[-1]] if before else 0.0,
+                    "eval": {split: _metrics_of(summary) for split, summary in e["eval"].items()}})
+    return out
+
+
+def _metrics_of(summary: dict) -> dict[str, float]:
+    return {key: float(summary[key]) for _, key, _ in METRICS if key in summary}
+
+
+def best_evaluation(curve: list[dict], max_step: float = math.inf) -> dict | None:
+    """The evaluation with the highest score-split SPL among those at `step <= max_step`
+    (ties: the earliest)."""
+    best = None
+    for point in curve:
+        if point["step"] <= max_step and SCORE_SPLIT in point["eval"]:
+            if best is None or point["eval"][SCORE_SPLIT]["spl"] > best["eval"][SCORE_SPLIT]["spl"]:
+                best = point
+    return best
+
+
+def converged(curve: list[dict]) -> bool:
+    """Whether the score-split SPL stopped improving over the last quarter of the run: its best
+    evaluation lies within the first `CONVERGED_FRACTION` of the steps trained."""
+    best = best_evaluation(curve)
+    return best is not None and best["step"] <= CONVERGED_FRACTION * curve[-1]["step"]
+
+
+def next_budget(budget: Budget, trained: int, eval_every: int) -> int | None:
+    """The grown iteration budget (a multiple of `eval_every`), or None at the cap."""
+    if trained >= budget.max_iterations:
+        return None
+    grown = math.ceil(trained * budget.growth / eval_every) * eval_every
+    return min(max(grown, trained + eval_every), budget.max_iterations)
+
+
+def train_to_convergence(cfg: Config, run_dir: pathlib.Path, budget: Budget, progress: bool = True) -> dict:
+    """Trains (or resumes) `cfg` in `run_dir`, growing the budget until `converged`."""
+    iterations = budget.iterations
+    if (run_dir / runs.CONFIG_FILE).is_file():  # an earlier, interrupted call may have grown the budget
+        iterations = max(iterations, runs.read_run_config(run_dir).num_iterations)
+    start = time.time()
+    while True:
+        cfg = dataclasses.replace(cfg, num_iterations=iterations)
+        # A finished run (its latest checkpoint at `iterations`) returns at once: train() then
+        # only re-evaluates, so skip it when the log already ends there.
+        events = runs.read_events(run_dir)
+        last_eval = max([e["step"] for e in events if e.get("event") == "eval"], default=0)
+        if last_eval < iterations or not (run_dir / "eval").is_dir():
+            train.train(cfg, run_dir=run_dir, resume=True, progress=progress)
+        curve = eval_curve(runs.read_events(run_dir))
+        if converged(curve):
+            return {"converged": True, "iterations": iterations, "seconds": time.time() - start}
+        grown = next_budget(budget, iterations, cfg.eval_every)
+        if grown is None:
+            print(f"{run_dir}: not converged at the cap of {iterations} iterations", file=sys.stderr)
+            return {"converged": False, "iterations": iterations, "seconds": time.time() - start}
+        print(f"{run_dir}: best {SCORE_SPLIT} SPL in the last quarter; extending to {grown} iterations", file=sys.stderr)
+        iterations = grown
+
+
+def evaluate_best(run_dir: pathlib.Path, splits: tuple[str, ...], progress: bool = True) -> dict:
+    """Restores the run's best checkpoint and evaluates whole splits: summaries, decision
+    statistics and success of episodes with and without a graph jump."""
+    run = train.load_run(run_dir, list(splits), checkpoint="best")
+    cfg = run.config
+    fn = evaluate.model_rollout_fn(run.agent, cfg.rollout, run.train_state.params,
+                                   evaluate.stream_slots(cfg.eval_batch_size, run.mesh))
+    key = train.eval_key(cfg)
+    out = {}
+    for split in splits:
+        result = evaluate.evaluate_split(fn, run.dataset, split, batch_size=cfg.eval_batch_size, key=key,
+                                         max_episodes=cfg.data.max_eval_episodes, progress=progress, mesh=run.mesh)
+        evaluate.write_result(result, run_dir / "eval", f"best_step{run.step}")
+        out[split] = {"metrics": _metrics_of(result.summary), "decisions": decision_summary(result),
+                      "num_episodes": int(result.summary["num_episodes"])}
+    return {"step": run.step, "splits": out}
+
+
+def decision_summary(result: evaluate.SplitResult) -> dict[str, float]:
+    """How the agent moved over a split (see `evaluate.decision_statistics`)."""
+    per = result.per_episode
+    moves, jumps, backtracks = (np.asarray(per[k], np.float64) for k in ("moves", "jumps", "backtracks"))
+    jumped = np.asarray(per["jumped"], bool)
+    success = np.asarray(per["success"], np.float64)
+    total_moves = max(moves.sum(), 1.0)
+    return {
+        "decisions_per_episode": float(np.mean(per["decisions"])),
+        "jump_share_of_moves": float(jumps.sum() / total_moves),
+        "backtrack_share_of_moves": float(backtracks.sum() / total_moves),
+        "episodes_with_jump": float(jumped.mean()),
+        "sr_with_jump": float(success[jumped].mean()) if jumped.any() else float("nan"),
+        "sr_without_jump": float(success[~jumped].mean()) if (~jumped).any() else float("nan"),
+        "graph_overflows": int(np.sum(per["graph_overflow"])),
+    }
+
+
+def run_trained_seed(table: Table, row: Row, seed: int, out_dir: pathlib.Path, data_dir: str | None,
+                     progress: bool = True) -> dict:
+    cfg = row_config(table, row, seed, data_dir)
+    run_dir = out_dir / row.name / f"seed{seed}"
+    wall = time.time()
+    status = train_to_convergence(cfg, run_dir, row.budget, progress=progress)
+    events = runs.read_events(run_dir)
+    curve = eval_curve(events)
+    best = evaluate_best(run_dir, table.splits, progress=progress)
+    compile_s = [e["compile_s"] for e in events if e.get("event") == "compile"]
+    return {
+        "row": row.name, "seed": seed, "config": row.config, "overrides": list(row.overrides + table.overrides),
+        "fingerprint": row_fingerprint(table, row, seed, data_dir), "converged": status["converged"], "iterations": status["iterations"],
+        "best_step": best["step"], "train_seconds": curve[-1]["train_s"] if curve else None,
+        "compile_seconds": compile_s, "wall_seconds_this_call": time.time() - wall,
+        "eval": best["splits"], "curve": curve, "finished": _now(), "machine": machine(),
+    }
+
+
+def run_reference_seed(table: Table, row: Row, seed: int, data_dir: str | None) -> dict:
+    import jax
+
+    data = data_dir or table.data_dir
+    cfg = configs.get(next(r.config for r in table.rows if r.trained))
+    if data is not None:
+        cfg = config_lib.override(cfg, [f"data.data_dir={data}"])
+    cfg = config_lib.override(cfg, [*table.overrides, f"seed={seed}"])
+    dataset = train.prepare_dataset(cfg, progress=False)
+    out = {}
+    for split in table.splits:
+        max_hops = max(dataset.splits[split].max_path_len - 1, 5) + 1
+        result = evaluate.evaluate_split(
+            evaluate.reference_rollout_fn(row.reference, max_hops), dataset, split, batch_size=cfg.eval_batch_size,
+            key=jax.random.fold_in(jax.random.key(seed), 1), max_episodes=cfg.data.max_eval_episodes, progress=False)
+        out[split] = {"metrics": _metrics_of(result.summary), "num_episodes": int(result.summary["num_episodes"])}
+    return {"row": row.name, "seed": seed, "reference": row.reference, "fingerprint": f"reference-{row.reference}",
+            "eval": out, "finished": _now(), "machine": machine()}
+
+
+# ---------------------------------------------------------------------------------------------
+# Step times, side by side
+
+
+def measure_step_times(table: Table, rows: list[Row], out_dir: pathlib.Path, data_dir: str | None,
+                       steps: int = 8, rounds: int = 3) -> dict:
+    """Median seconds per train step of each trained row, measured in one process, the rows
+    alternating (`rounds` x `steps` steps each, after a compile and a warm-up step), with the
+    parameters of the row's seed-0 run where it has a checkpoint (a trained agent's routes,
+    which set the route-update rounds, differ from an untrained one's)."""
+    import jax
+
+    setups = {}
+    for row in rows:
+        cfg = row_config(table, row, 0, data_dir)
+        run_dir = out_dir / row.name / "seed0"
+        try:
+            loaded = train.load_run(run_dir, [cfg.data.train_split], checkpoint="latest")
+            cfg, dataset, state = loaded.config, loaded.dataset, loaded.train_state
+        except (FileNotFoundError, ValueError):
+            dataset = train.prepare_dataset(cfg, progress=False)
+            cfg = train.effective_config(cfg, dataset)
+            state = train.fresh_train_state(cfg, dataset, None)
+        step_fn = train.make_train_step(train.make_agent(cfg), cfg.rollout, cfg.optim)
+        split = dataset.splits[cfg.data.train_split]
+        batches = [split.batch(train.batch_indices(cfg.seed, 10_000 + i, len(split), cfg.batch_size))
+                   for i in range(steps)]
+        state, metrics = step_fn(state, dataset.sim_params, batches[0])
+        jax.block_until_ready(metrics)
+        setups[row.name] = (step_fn, state, dataset.sim_params, batches)
+    times: dict[str, list[float]] = {name: [] for name in setups}
+    for _ in range(rounds):
+        for name, (step_fn, state, sim_params, batches) in setups.items():
+            for batch in batches:
+                t = time.perf_counter()
+                state, metrics = step_fn(state, sim_params, batch)
+                jax.block_until_ready(metrics)
+                times[name].append(time.perf_counter() - t)
+            setups[name] = (step_fn, state, sim_params, batches)
+    return {
+        "rows": {name: {"median_s": float(np.median(t)), "min_s": float(np.min(t)), "max_s": float(np.max(t))}
+                 for name, t in times.items()},
+        "steps_per_round": steps, "rounds": rounds, "measured": _now(), "machine": machine(),
+        "load_average": list(os.getloadavg()),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# The report
+
+
+def _stats(values: list[float]) -> tuple[float, float]:
+    arr = np.asarray([v for v in values if v is not None and not np.isnan(v)], np.float64)
+    if arr.size == 0:
+        return float("nan"), float("nan")
+    return float(arr.mean()), float(arr.std(ddof=1)) if arr.size > 1 else 0.0
+
+
+def _seeds(n: int) -> str:
+    return "1 seed" if n == 1 else f"{n} seeds"
+
+
+def _fmt(mean: float, sd: float, digits: int = 1) -> str:
+    if np.isnan(mean):
+        return "-"
+    return f"{mean:.{digits}f} ± {sd:.{digits}f}"
+
+
+def summarize(table: Table, records: Records) -> dict:
+    """Means and standard deviations per row, at convergence and at equal training time."""
+    step_s = records.data.get("step_seconds", {}).get("rows", {})
+    rows_out: dict[str, Any] = {}
+    for row in table.rows:
+        seeds = [records.data["seeds"].get(f"{row.name}/seed{s}") for s in range(row.seeds)]
+        seeds = [r for r in seeds if r is not None]
+        rows_out[row.name] = {"label": row.label, "seeds": [r["seed"] for r in seeds], "complete": len(seeds) == row.seeds}
+        if not seeds:
+            continue
+        conv = {split: {key: _stats([r["eval"][split]["metrics"].get(key) for r in seeds])
+                        for _, key, _ in METRICS} for split in table.splits}
+        rows_out[row.name]["at_convergence"] = conv
+        if row.trained:
+            rows_out[row.name]["best_step"] = _stats([r["best_step"] for r in seeds])
+            rows_out[row.name]["iterations"] = [r["iterations"] for r in seeds]
+            rows_out[row.name]["converged"] = [r["converged"] for r in seeds]
+            rows_out[row.name]["train_seconds_measured"] = _stats([r["train_seconds"] for r in seeds])
+            decisions = {split: {k: _stats([r["eval"][split]["decisions"][k] for r in seeds])
+                                 for k in seeds[0]["eval"][split]["decisions"]} for split in table.splits}
+            rows_out[row.name]["decisions"] = decisions
+            if row.name in step_s:
+                rows_out[row.name]["step_seconds"] = step_s[row.name]["median_s"]
+    trained = [r for r in table.rows if r.trained and "step_seconds" in rows_out[r.name]]
+    equal = None
+    if trained and all(rows_out[r.name]["complete"] for r in trained):
+        budget_s = min(rows_out[r.name]["best_step"][0] * rows_out[r.name]["step_seconds"] for r in trained)
+        equal = {"budget_seconds": budget_s, "rows": {}}
+        for r in trained:
+            max_step = budget_s / rows_out[r.name]["step_seconds"]
+            picks = [best_evaluation(rec["curve"], max_step) for rec in
+                     (records.data["seeds"][f"{r.name}/seed{s}"] for s in range(r.seeds))]
+            equal["rows"][r.name] = {
+                "max_step": max_step, "steps": [p["step"] for p in picks],
+                "metrics": {split: {key: _stats([p["eval"][split].get(key) for p in picks]) for _, key, _ in METRICS}
+                            for split in table.splits},
+            }
+    return {"rows": rows_out, "equal_time": equal}
+
+
+def _difference(a: tuple[float, float], b: tuple[float, float], scale: float, num_seeds: int) -> str:
+    (ma, sa), (mb, sb) = a, b
+    if np.isnan(ma) or np.isnan(mb):
+        return "-"
+    if num_seeds < 2:
+        return f"{(ma - mb) * scale:+.1f} (one seed: no spread to judge it by)"
+    delta = (ma - mb) * scale
+    bound = 2 * max(sa, sb) * scale
+    verdict = "difference" if abs(delta) > bound else "no measurable difference"
+    return f"{delta:+.1f} (2 sd: {bound:.1f}): {verdict}"
+
+
+def format_report(table: Table, records: Records, summary: dict) -> str:
+    cols = [(c, k, s) for c, k, s in METRICS if c in table.metrics]
+    rows = summary["rows"]
+    lines = [f"# {table.name}: {table.title}", "",
+             f"Data: {table.data_note}. Command: `python -m experiments.results {table.name}`. "
+             f"Mean ± standard deviation over seeds (sample sd); SR, OSR, SPL, nDTW in %, TL and NE in metres.", ""]
+
+    def block(title: str, values: Callable[[str, str], dict | None], extra: Callable[[str], str]) -> None:
+        lines.extend([f"## {title}", "", "| agent | split | " + " | ".join(c for c, _, _ in cols) + " | |",
+                      "|---|---|" + "---|" * len(cols) + "---|"])
+        for row in table.rows:
+            for split in table.splits:
+                v = values(row.name, split)
+                if v is None:
+                    continue
+                cells = [_fmt(v[k][0] * s, v[k][1] * s, 2 if s == 1.0 else 1) for _, k, s in cols]
+                lines.append(f"| {row.label} | {split} | " + " | ".join(cells) + f" | {extra(row.name)} |")
+        lines.append("")
+
+    def conv(name, split):
+        return rows[name].get("at_convergence", {}).get(split)
+
+    def conv_extra(name):
+        r = rows[name]
+        if "best_step" not in r:
+            return _seeds(len(r["seeds"]))
+        t = r.get("step_seconds")
+        time_s = f", {r['best_step'][0] * t / 60:.1f} min to the best at {t:.3f} s/step" if t else ""
+        conv_flags = "all converged" if all(r["converged"]) else f"converged: {r['converged']}"
+        return (f"{_seeds(len(r['seeds']))}; best at step {r['best_step'][0]:.0f} ± {r['best_step'][1]:.0f} of "
+                f"{r['iterations']}{time_s}; {conv_flags}")
+
+    block("At convergence (each seed's best checkpoint by val_unseen SPL)", conv, conv_extra)
+    eq = summary["equal_time"]
+    if eq is not None:
+        lines.append(f"Equal training time: {eq['budget_seconds'] / 60:.1f} min of training per agent "
+                     "(the fastest-converging agent's mean steps to its best, times its step time; "
+                     "each agent's steps = that time / its own step time).")
+        lines.append("")
+        block("At equal training time", lambda n, s: eq["rows"].get(n, {}).get("metrics", {}).get(s),
+              lambda n: (f"steps ≤ {eq['rows'][n]['max_step']:.0f} (best at {eq['rows'][n]['steps']})"
+                         if n in eq["rows"] else ""))
+    base = table.baseline
+    if rows.get(base, {}).get("at_convergence"):
+        lines.extend([f"## Differences from {table.row(base).label} (mean difference; a difference only beyond "
+                      "twice the larger seed sd)", ""])
+        for row in table.rows:
+            if row.name == base or "at_convergence" not in rows[row.name]:
+                continue
+            for split in table.splits:
+                for c, k, s in cols:
+                    if c not in ("SR", "SPL"):
+                        continue
+                    n = min(len(rows[row.name]["seeds"]), len(rows[base]["seeds"]))
+                    d = _difference(rows[row.name]["at_convergence"][split][k], rows[base]["at_convergence"][split][k], s, n)
+                    line = f"- {row.label} − baseline, {split} {c}, at convergence: {d}"
+                    if eq is not None and row.name in eq["rows"] and base in eq["rows"]:
+                        d2 = _difference(eq["rows"][row.name]["metrics"][split][k], eq["rows"][base]["metrics"][split][k], s, n)
+                        line += f"; at equal time: {d2}"
+                    lines.append(line)
+        lines.append("")
+    dec_rows = [r for r in table.rows if "decisions" in rows[r.name]]
+    if dec_rows:
+        lines.extend(["## How the trained agents move (best checkpoints, means over seeds)", "",
+                      "| agent | split | decisions / episode | jumps (> 1 hop) / moves | backtracks / moves | "
+                      "episodes with a jump | SR with a jump | SR without |", "|---|---|---|---|---|---|---|---|"])
+        for r in dec_rows:
+            for split in table.splits:
+                d = rows[r.name]["decisions"][split]
+                pct = lambda k: _fmt(d[k][0] * 100, d[k][1] * 100)  # noqa: E731
+                lines.append(f"| {r.label} | {split} | {_fmt(*d['decisions_per_episode'], digits=2)} | "
+                             f"{pct('jump_share_of_moves')} | {pct('backtrack_share_of_moves')} | "
+                             f"{pct('episodes_with_jump')} | {pct('sr_with_jump')} | {pct('sr_without_jump')} |")
+        lines.append("")
+    step_s = records.data.get("step_seconds")
+    if step_s:
+        per = ", ".join(f"{n} {v['median_s']:.3f} s" for n, v in step_s["rows"].items())
+        lines.append(f"Step times (median, side by side, {step_s['measured']}, {step_s['machine']['cpu']}, "
+                     f"{step_s['machine']['cores']} cores): {per}.")
+    machines = sorted({(r["machine"]["cpu"], r["machine"]["cores"]) for r in records.data["seeds"].values()})
+    dates = sorted(r["finished"][:10] for r in records.data["seeds"].values())
+    if dates:
+        lines.append(f"Runs finished {dates[0]} to {dates[-1]} on " + "; ".join(f"{c} ({n} cores)" for c, n in machines) + ".")
+    return "\n".join(lines) + "\n"
+
+
+def plot_table(table: Table, records: Records, summary: dict, out_path: pathlib.Path) -> pathlib.Path:
+    """Bars of SR and SPL per row and split at convergence, every seed a point."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(table.splits), figsize=(4.2 * len(table.splits), 3.6), squeeze=False)
+    width = 0.8 / max(len(table.rows), 1)
+    for ax, split in zip(axes[0], table.splits):
+        for i, row in enumerate(table.rows):
+            seeds = [r for k, r in records.data["seeds"].items() if k.startswith(row.name + "/")]
+            for j, key in enumerate(("success_rate", "spl")):
+                vals = [100 * r["eval"][split]["metrics"][key] for r in seeds if split in r["eval"]]
+                if not vals:
+                    continue
+                x = j + (i - (len(table.rows) - 1) / 2) * width
+                ax.bar(x, np.mean(vals), width * 0.9, color=f"C{i}", alpha=0.6, label=row.label if j == 0 else None)
+                ax.scatter(np.full(len(vals), x) + np.linspace(-0.25, 0.25, len(vals)) * width, vals,
+                           color="black", s=10, zorder=3)
+        ax.set_xticks([0, 1], ["SR", "SPL"])
+        ax.set_ylabel("%")
+        ax.set_title(split)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(f"{table.name}: at convergence (bars: mean; points: seeds)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out_path, dpi=100)
+    plt.close(fig)
+    return out_path
+
+
+def plot_curves(table: Table, records: Records, summary: dict, out_path: pathlib.Path) -> pathlib.Path:
+    """Score-split SPL of every trained seed against iterations and against training time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_it, ax_t) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for i, row in enumerate(table.rows):
+        if not row.trained:
+            continue
+        step_s = summary["rows"][row.name].get("step_seconds")
+        for k, rec in sorted((k, r) for k, r in records.data["seeds"].items() if k.startswith(row.name + "/")):
+            steps = np.array([p["step"] for p in rec["curve"]])
+            spl = np.array([100 * p["eval"][SCORE_SPLIT]["spl"] for p in rec["curve"]])
+            label = row.label if rec["seed"] == 0 else None
+            ax_it.plot(steps, spl, color=f"C{i}", lw=1, marker="o", ms=2, alpha=0.8, label=label)
+            seconds = steps * step_s if step_s else np.array([p["train_s"] for p in rec["curve"]])
+            ax_t.plot(seconds / 60, spl, color=f"C{i}", lw=1, marker="o", ms=2, alpha=0.8, label=label)
+    ax_it.set_xlabel("iterations")
+    ax_t.set_xlabel("training time, min (iterations × step time measured side by side)")
+    for ax in (ax_it, ax_t):
+        ax.set_ylabel(f"{SCORE_SPLIT} SPL, %")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"{table.name}: learning curves, one line per seed", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out_path, dpi=100)
+    plt.close(fig)
+    return out_path
+
+
+def write_report(table: Table, records: Records, dirs: list[pathlib.Path]) -> dict:
+    summary = summarize(table, records)
+    records.data["summary"] = summary
+    records.save()
+    text = format_report(table, records, summary)
+    for d in dirs:
+        d.mkdir(parents=True, exist_ok=True)
+        (d / "table.md").write_text(text)
+        if records.data["seeds"]:
+            plot_table(table, records, summary, d / f"{table.name}.png")
+            if any(r.trained for r in table.rows):
+                plot_curves(table, records, summary, d / f"{table.name}_curves.png")
+    return summary
+
+
+# ---------------------------------------------------------------------------------------------
+# The driver
+
+
+def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, only: list[str] | None = None,
+              seeds: int | None = None, data_dir: str | None = None, report_only: bool = False,
+              measure: str = "auto", progress: bool = True) -> dict:
+    """Trains and evaluates every unfinished (row, seed) of `table`, then writes the report.
+
+    Args:
+      out: where run folders go (`<out>/<table>/<row>/seed<s>`) with a copy of the records.
+      record: the committed records folder (`<record>/<table>/`), or None.
+      only: row names to run (the report covers all recorded rows).
+      seeds: seeds per row instead of the table's.
+      data_dir: the data folder instead of the table's (tests).
+      report_only: train nothing, rebuild the report from the records.
+      measure: "auto" measures step times once every trained row is complete and none are
+        recorded; "always" re-measures; "never" skips.
+    """
+    if seeds is not None:
+        table = dataclasses.replace(table, rows=tuple(dataclasses.replace(r, seeds=seeds) for r in table.rows))
+    if only:
+        for name in only:
+            table.row(name)  # raises for an unknown row
+    out_dir = out / table.name
+    dirs = [out_dir] + ([record / table.name] if record is not None else [])
+    records = Records(table, [d / "results.json" for d in reversed(dirs)])
+    if not report_only:
+        for row in table.rows:
+            if only and row.name not in only:
+                continue
+            for seed in range(row.seeds):
+                if records.get(row, seed, row_fingerprint(table, row, seed, data_dir)) is not None:
+                    print(f"[{table.name}] {row.name} seed {seed}: recorded, skipped", file=sys.stderr)
+                    continue
+                print(f"[{table.name}] {row.name} seed {seed}: running", file=sys.stderr)
+                rec = (run_trained_seed(table, row, seed, out_dir, data_dir, progress) if row.trained
+                       else run_reference_seed(table, row, seed, data_dir))
+                records.put(row, seed, rec)
+    trained = [r for r in table.rows if r.trained]
+    complete = all(records.get(r, s, row_fingerprint(table, r, s, data_dir)) is not None
+                   for r in trained for s in range(r.seeds))
+    if trained and (measure == "always" or (measure == "auto" and complete and "step_seconds" not in records.data)):
+        print(f"[{table.name}] measuring step times side by side", file=sys.stderr)
+        records.data["step_seconds"] = measure_step_times(table, trained, out_dir, data_dir)
+        records.save()
+    summary = write_report(table, records, dirs)
+    print((dirs[-1] / "table.md").read_text())
+    return summary
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("table", help=f"one of: {', '.join(sorted(TABLES))}")
+    parser.add_argument("--only", default=None, help="comma-separated row names")
+    parser.add_argument("--seeds", type=int, default=None, help="seeds per row (default: the table's)")
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/results"))
+    parser.add_argument("--record", type=pathlib.Path, default=pathlib.Path("docs/results"),
+                        help="committed records folder ('none' to keep records under --out only)")
+    parser.add_argument("--data", default=None, help="the data folder instead of the table's")
+    parser.add_argument("--report", action="store_true", help="train nothing; rebuild the report")
+    parser.add_argument("--measure", choices=["auto", "always", "never"], default="auto")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    args = parser.parse_args(argv)
+    try:
+        table = get_table(args.table)
+    except ValueError as err:
+        parser.error(str(err))
+    from egp_jax import cli
+
+    cli._compilation_cache()
+    record = None if str(args.record) == "none" else args.record
+    run_table(table, out=args.out, record=record, only=args.only.split(",") if args.only else None,
+              seeds=args.seeds, data_dir=args.data, report_only=args.report, measure=args.measure,
+              progress=not args.quiet)
+
+
+if __name__ == "__main__":
+    main()
