@@ -222,7 +222,7 @@ def decision_statistics(out: rollout.RolloutOutput) -> dict[str, jax.Array]:
     neighbour); `jumped`: the episode made at least one jump.
     """
     moves = out.active & ~out.stop
-    steps = jnp.arange(out.active.shape[1], dtype=jnp.int32)
+    steps = jnp.arange(out.active.shape[1], dtype=jnp.int32)[None, :]
     jumps = moves & (out.route_hops > 1)
     count = lambda x: jnp.sum(x.astype(jnp.int32), axis=1)  # noqa: E731
     return {

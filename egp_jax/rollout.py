@@ -57,9 +57,9 @@ class Mode(enum.Enum):
 class RolloutConfig:
     """Static sizes and switches of a rollout.
 
-    `max_nodes`/`max_edges` default to `graph.default_capacity(max_decisions, 13, top_k)`, which
-    no R2R episode can overflow; `max_route_hops` bounds a graph jump's hops (a route runs through
-    visited nodes only, so `max_decisions + 1` hops always suffice: intermediates are distinct
+    `max_nodes`/`max_edges` default to `graph.default_capacity(max_decisions, D, top_k)` for
+    the world's largest degree D (`capacity`), which no episode can overflow; `max_route_hops`
+    bounds a graph jump's hops (a route runs through visited nodes only, so `max_decisions + 1` hops always suffice: intermediates are distinct
     visited nodes). Along a jump the decoder is updated on every intermediate hop
     (`update_along_route`, as the paper) or, with `max_route_updates = u`, on the last u of them:
     a speed knob, since under vmap each possible update is computed for every episode.
@@ -90,9 +90,10 @@ class RolloutConfig:
     early_exit: bool = True
     remat_decisions: bool = False
 
-    @property
-    def capacity(self) -> tuple[int, int]:
-        nodes, edges = graph_lib.default_capacity(self.max_decisions, 13, self.top_k)
+    def capacity(self, max_degree: int) -> tuple[int, int]:
+        """(max_nodes, max_edges) of the agent's graph in a world of largest degree
+        `max_degree` (`SimParams.max_degree`: 13 on R2R, giving 134 and 266 at 10 decisions)."""
+        nodes, edges = graph_lib.default_capacity(self.max_decisions, max_degree, self.top_k)
         return (self.max_nodes or nodes, self.max_edges or edges)
 
     @property
@@ -402,7 +403,7 @@ def start_episode(
     feature_size = sim_params.feature_size + simulator.ANGLE_FEATURE_SIZE
     decoder = DecoderState(h=h0, c=c0, prev_action=jnp.zeros((feature_size,), jnp.float32))
     sim_state = simulator.reset(sim_params, episode)
-    max_nodes, max_edges = config.capacity
+    max_nodes, max_edges = config.capacity(sim_params.max_degree)
     graph = graph_lib.init(
         max_nodes, max_edges, agent.config.node_dim, simulator.ANGLE_FEATURE_SIZE, sim_state.viewpoint,
         jnp.zeros((agent.config.node_dim,), jnp.float32),
@@ -691,7 +692,7 @@ def init_params(agent: Agent, config: RolloutConfig, sim_params: SimParams, epis
     """Initialises every parameter of `agent` on one (unbatched) episode's shapes."""
     d = sim_params.max_degree
     feature_size = sim_params.feature_size + simulator.ANGLE_FEATURE_SIZE
-    max_nodes, max_edges = config.capacity
+    max_nodes, max_edges = config.capacity(sim_params.max_degree)
     node_dim = agent.config.node_dim
     graph = graph_lib.init(
         max_nodes, max_edges, node_dim, simulator.ANGLE_FEATURE_SIZE, episode.start, jnp.zeros((node_dim,))

@@ -32,7 +32,7 @@ from flax import struct
 
 from egp_jax.errors import DataError
 
-MAX_DEGREE = 16  # D: neighbour-table capacity (the real maximum degree is 13)
+MAX_DEGREE = 16  # the largest degree a World accepts (the real maximum is 13)
 UNREACHABLE = 1.0e6  # metres; the finite stand-in for "no path" in SimParams.distances
 
 
@@ -202,40 +202,54 @@ class World:
         return out
 
     @classmethod
-    def from_graphs(cls, graphs: Sequence[ScanGraph], max_viewpoints: int | None = None) -> "World":
+    def from_graphs(
+        cls, graphs: Sequence[ScanGraph], max_viewpoints: int | None = None, max_degree: int | None = None
+    ) -> "World":
         """Pads scan graphs to one capacity and computes their shortest-path tables.
 
         Args:
           graphs: one per scan.
           max_viewpoints: the capacity V; by default the largest scan's size.
+          max_degree: the neighbour-table width D; by default the largest degree in `graphs`
+            (13 on the real R2R scans), which also bounds the agent's graph
+            (`graph.default_capacity`), so no slot is wider than the data needs.
 
         Raises:
-          DataError: a scan larger than `max_viewpoints` or with degree above MAX_DEGREE.
+          DataError: a scan larger than `max_viewpoints`, or a degree above `max_degree` or
+            MAX_DEGREE.
         """
         if not graphs:
             raise DataError("a World needs at least one scan")
         v_cap = max(g.num_viewpoints for g in graphs) if max_viewpoints is None else max_viewpoints
+        adjacencies = []
+        for g in graphs:
+            adjacency: list[list[int]] = [[] for _ in range(g.num_viewpoints)]
+            for a, b in g.edges:
+                adjacency[a].append(int(b))
+                adjacency[b].append(int(a))
+            adjacencies.append(adjacency)
+        limit = MAX_DEGREE if max_degree is None else min(max_degree, MAX_DEGREE)
+        for g, adjacency in zip(graphs, adjacencies):
+            for v, nbrs in enumerate(adjacency):
+                if len(nbrs) > limit:
+                    raise DataError(
+                        f"scan {g.scan!r} viewpoint {g.viewpoint_ids[v]!r} has degree {len(nbrs)} > {limit}"
+                    )
+        if max_degree is None:
+            max_degree = max([1] + [len(nbrs) for adjacency in adjacencies for nbrs in adjacency])
         s_ = len(graphs)
         positions = np.zeros((s_, v_cap, 3))
         heights = np.zeros((s_, v_cap))
-        neighbors = np.tile(np.arange(v_cap, dtype=np.int32)[None, :, None], (s_, 1, MAX_DEGREE))
-        neighbor_mask = np.zeros((s_, v_cap, MAX_DEGREE), dtype=bool)
+        neighbors = np.tile(np.arange(v_cap, dtype=np.int32)[None, :, None], (s_, 1, max_degree))
+        neighbor_mask = np.zeros((s_, v_cap, max_degree), dtype=bool)
         distances = np.full((s_, v_cap, v_cap), np.inf)
-        for s, g in enumerate(graphs):
+        for s, (g, adjacency) in enumerate(zip(graphs, adjacencies)):
             n = g.num_viewpoints
             if n > v_cap:
                 raise DataError(f"scan {g.scan!r} has {n} viewpoints, above the capacity {v_cap}")
             positions[s, :n] = g.positions
             heights[s, :n] = g.heights
-            adjacency: list[list[int]] = [[] for _ in range(n)]
-            for a, b in g.edges:
-                adjacency[a].append(int(b))
-                adjacency[b].append(int(a))
             for v, nbrs in enumerate(adjacency):
-                if len(nbrs) > MAX_DEGREE:
-                    raise DataError(
-                        f"scan {g.scan!r} viewpoint {g.viewpoint_ids[v]!r} has degree {len(nbrs)} > {MAX_DEGREE}"
-                    )
                 nbrs = sorted(nbrs, key=lambda k: g.viewpoint_ids[k])
                 neighbors[s, v, : len(nbrs)] = nbrs
                 neighbor_mask[s, v, : len(nbrs)] = True
@@ -294,7 +308,7 @@ class FeatureTable:
 class SimParams:
     """World tables for the jitted simulator, metrics and models (float32, read-only).
 
-    S scans, V viewpoint slots, D = MAX_DEGREE neighbour slots, R feature rows, F feature size.
+    S scans, V viewpoint slots, D neighbour slots (the largest degree), R feature rows, F feature size.
     """
 
     positions: jax.Array  # [S, V, 3] float32

@@ -9,6 +9,8 @@
   proxies, pooling dim 32, 3 message-passing steps, 10 decisions, batch 28, lr 1e-4) on the real
   graphs; features default to `synthetic` 2048-d until real ResNet features are supplied.
 * `r4r`: as `r2r` with 20 decisions on the R4R files.
+* `r2r_cpu`, `r4r_cpu` (and their `_local` baselines): the synth widths on the real graphs and
+  instructions without image features, sized for the 2-core CPU (the real-data result tables).
 * ablations of the synth preset: `synth_local` (the base agent alone), `synth_mp0` (no message
   passing), `synth_channels1`, `synth_graphdim_x3`, `synth_topk4`, `synth_sup_shortest`,
   `synth_sup_furthest`, `synth_full_graph`, `synth_no_route_updates`, `synth_no_vision`.
@@ -67,6 +69,32 @@ SYNTH = Config(
     checkpoint_every=100,
 )
 
+# CPU-sized runs on the real data (the result tables of README "Results"): the synth preset's
+# widths, optimisation and schedule on the 90 real Matterport3D graphs, the real R2R (or R4R)
+# instructions and vocabulary, and no image features (angle features only), so a run fits the
+# 2-core machine. They differ from `r2r` / `r4r` in the network widths (hidden 128 instead of
+# 512, planner 64 instead of 256, 2 channels and 2 message-passing steps instead of 3), the
+# batch (16 instead of 28), the learning rate (1e-3 instead of 1e-4) and the missing vision.
+R2R_CPU = replace(
+    SYNTH,
+    name="r2r_cpu",
+    data=DataConfig(data_dir="../shared/data", features="none"),
+    eval_every=500,
+    checkpoint_every=500,
+    num_iterations=4000,
+    log_every=50,
+)
+
+# R4R from real R2R (`egp r4r` into `data/r4r/R4R/`, the real graphs and vocabulary beside it),
+# 20 decisions as the original code's R4R setting.
+R4R_CPU = replace(
+    R2R_CPU,
+    name="r4r_cpu",
+    data=DataConfig(data_dir="data/r4r", connectivity_dir="../shared/data/connectivity",
+                    vocab="../shared/data/vocab/train_vocab.txt", dataset="R4R", features="none"),
+    rollout=replace(R2R_CPU.rollout, max_decisions=20),
+)
+
 TINY = Config(
     name="tiny",
     data=DataConfig(data_dir="data/synth_small", features="auto", max_eval_episodes=16),
@@ -113,9 +141,13 @@ def _ablations(base: Config) -> dict[str, Config]:
     }
 
 
+def _local(base: Config) -> dict[str, Config]:
+    return {f"{base.name}_local": _ablations(base)[f"{base.name}_local"]}
+
+
 PRESETS: dict[str, Config] = {
-    "tiny": TINY, "synth": SYNTH, "r2r": R2R, "r4r": R4R,
-    **_ablations(SYNTH), **_ablations(R2R),
+    "tiny": TINY, "synth": SYNTH, "r2r": R2R, "r4r": R4R, "r2r_cpu": R2R_CPU, "r4r_cpu": R4R_CPU,
+    **_ablations(SYNTH), **_ablations(R2R), **_local(R2R_CPU), **_local(R4R_CPU), **_local(TINY),
 }
 
 

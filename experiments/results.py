@@ -47,7 +47,7 @@ from typing import Any, Callable
 import numpy as np
 
 from egp_jax import config as config_lib
-from egp_jax import evaluate, runs, train
+from egp_jax import evaluate, parallel, runs, train
 from egp_jax.config import Config
 from experiments import configs
 
@@ -383,18 +383,22 @@ def measure_step_times(table: Table, rows: list[Row], out_dir: pathlib.Path, dat
         run_dir = out_dir / row.name / "seed0"
         try:
             loaded = train.load_run(run_dir, [cfg.data.train_split], checkpoint="latest")
-            cfg, dataset, state = loaded.config, loaded.dataset, loaded.train_state
+            cfg, dataset, state, mesh = loaded.config, loaded.dataset, loaded.train_state, loaded.mesh
         except (FileNotFoundError, ValueError):
             dataset = train.prepare_dataset(cfg, progress=False)
             cfg = train.effective_config(cfg, dataset)
-            state = train.fresh_train_state(cfg, dataset, None)
-        step_fn = train.make_train_step(train.make_agent(cfg), cfg.rollout, cfg.optim)
+            mesh = parallel.make_mesh(cfg.devices)
+            state = train.fresh_train_state(cfg, dataset, mesh)
+        # The same jitted step as training (cached on agent, configs and mesh): no new compile
+        # when the row was trained in this process.
+        step_fn = train.make_train_step(train.make_agent(cfg), cfg.rollout, cfg.optim, mesh)
         split = dataset.splits[cfg.data.train_split]
-        batches = [split.batch(train.batch_indices(cfg.seed, 10_000 + i, len(split), cfg.batch_size))
+        batches = [parallel.shard_batch(split.batch(train.batch_indices(cfg.seed, 10_000 + i, len(split), cfg.batch_size)), mesh)
                    for i in range(steps)]
-        state, metrics = step_fn(state, dataset.sim_params, batches[0])
+        sim_params = parallel.replicate(dataset.sim_params, mesh)
+        state, metrics = step_fn(state, sim_params, batches[0])
         jax.block_until_ready(metrics)
-        setups[row.name] = (step_fn, state, dataset.sim_params, batches)
+        setups[row.name] = (step_fn, state, sim_params, batches)
     times: dict[str, list[float]] = {name: [] for name in setups}
     for _ in range(rounds):
         for name, (step_fn, state, sim_params, batches) in setups.items():

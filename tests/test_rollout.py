@@ -131,13 +131,14 @@ def test_capacity_overflow_is_flagged_not_silent():
 
 def test_more_node_capacity_does_not_change_the_rollout():
     _, sim_params, agent, params, batch = _setup()
-    big = dataclasses.replace(CONFIG, max_nodes=CONFIG.capacity[0] + 9, max_edges=CONFIG.capacity[1] + 13)
+    nodes, edges = CONFIG.capacity(sim_params.max_degree)
+    big = dataclasses.replace(CONFIG, max_nodes=nodes + 9, max_edges=edges + 13)
     run = lambda cfg: jax.jit(lambda p, b, k: rollout_lib.rollout(agent, p, cfg, sim_params, b, k, Mode.ARGMAX))(
         params, batch, jax.random.key(0)
     )
     a, b = run(CONFIG), run(big)
     np.testing.assert_array_equal(np.asarray(a.trajectory.viewpoint), np.asarray(b.trajectory.viewpoint))
-    n = CONFIG.capacity[0]
+    n = nodes
     np.testing.assert_allclose(np.asarray(a.logits), np.asarray(b.logits)[..., :n], rtol=1e-4, atol=1e-4)
 
 

@@ -127,12 +127,15 @@ def test_padding_of_scans_never_changes_results():
     ps, pb = small.sim_params(_features(small)), big.sim_params(_features(big))
     os_ = simulator.observe(ps, simulator.reset(ps, _episode(0, 1, 0.3)))
     ob = simulator.observe(pb, simulator.reset(pb, _episode(1, 1, 0.3)))
+    # The neighbour table is as wide as the largest degree: LINE's 2 alone, PLUS's 4 beside it.
+    assert ps.max_degree == 2 and pb.max_degree == 4
     m = np.asarray(os_.candidate_mask)
-    assert np.array_equal(m, np.asarray(ob.candidate_mask))
+    d = m.shape[0]
+    assert np.array_equal(m, np.asarray(ob.candidate_mask)[:d]) and not np.asarray(ob.candidate_mask)[d:].any()
     for name in ["candidates", "candidate_angles", "candidate_heading", "candidate_distance"]:
-        np.testing.assert_allclose(np.asarray(getattr(os_, name))[m], np.asarray(getattr(ob, name))[m])
+        np.testing.assert_allclose(np.asarray(getattr(os_, name))[m], np.asarray(getattr(ob, name))[:d][m])
     # feature column 0 holds the scan index, which differs by construction; the rest must agree
-    np.testing.assert_allclose(np.asarray(os_.candidate_features)[m][:, 1:], np.asarray(ob.candidate_features)[m][:, 1:])
+    np.testing.assert_allclose(np.asarray(os_.candidate_features)[m][:, 1:], np.asarray(ob.candidate_features)[:d][m][:, 1:])
     np.testing.assert_allclose(np.asarray(ps.distances[0, :3, :3]), np.asarray(pb.distances[1, :3, :3]))
 
 

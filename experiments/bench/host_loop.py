@@ -410,7 +410,7 @@ class HostLoopRollout:
         ep = _numpy_batch(batch)
         bsz = int(ep.scan.shape[0])
         t_max, hops_max = cfg.max_decisions, cfg.route_hops
-        n, e = cfg.capacity
+        n, e = cfg.capacity(world.neighbors.shape[2])
         h_max = cfg.max_trajectory_len
         feat_in = world.feature_size + ANGLE_FEATURE_SIZE
 

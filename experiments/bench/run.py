@@ -612,9 +612,9 @@ def _mid_episode(bench: Bench, batch):
     cfg = dataclasses.replace(bench.cfg.rollout, max_decisions=bench.settings.breakdown_decisions)
     cfg_full = bench.cfg.rollout
     # Same capacity as the full rollout, fewer decisions.
-    cfg = dataclasses.replace(cfg, max_nodes=cfg_full.capacity[0], max_edges=cfg_full.capacity[1],
-                              max_route_hops=cfg_full.route_hops)
     agent, sp = bench.agent, bench.dataset.sim_params
+    max_nodes, max_edges = cfg_full.capacity(sp.max_degree)
+    cfg = dataclasses.replace(cfg, max_nodes=max_nodes, max_edges=max_edges, max_route_hops=cfg_full.route_hops)
     keys = jax.random.split(jax.random.key(3), batch.scan.shape[0])
 
     @jax.jit
@@ -729,7 +729,7 @@ def measure_breakdown(bench: Bench) -> dict[str, Any]:
         "gradient of the decoder step": (grad_decode, (params, carry.decoder, text, batch, obs)),
         "gradient of the planner": (grad_plan, (params, graph, plan_context)),
     }
-    out = {"batch": s.breakdown_batch, "capacity": cfg.capacity, "num_route_updates": cfg.num_route_updates,
+    out = {"batch": s.breakdown_batch, "capacity": cfg.capacity(bench.dataset.sim_params.max_degree), "num_route_updates": cfg.num_route_updates,
            "mean_nodes": float(jnp.mean(graph.num_nodes)), "pieces": {}}
     piece_settings = dataclasses.replace(s, budget_s=min(s.budget_s, 2.0))
     for name, (fn, args) in pieces.items():
@@ -1021,7 +1021,7 @@ def run(settings: BenchSettings, out_dir: pathlib.Path, data_dir: pathlib.Path,
     bench = setup(settings, data_dir)
     _tick()
     print(f"[bench] setup done at {time.perf_counter() - t0:.0f} s", flush=True)
-    results["settings"]["capacity"] = bench.cfg.rollout.capacity
+    results["settings"]["capacity"] = bench.cfg.rollout.capacity(bench.dataset.sim_params.max_degree)
     results["settings"]["candidate_input_size"] = bench.dataset.sim_params.feature_size + simulator.ANGLE_FEATURE_SIZE
     measure = {"rollout": measure_rollout, "train": measure_train, "breakdown": measure_breakdown,
                "scaling": measure_scaling}

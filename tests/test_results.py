@@ -1,0 +1,159 @@
+"""The result-table runner: convergence rule, records, resume after a kill, report files."""
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import tempfile
+import textwrap
+
+import pytest
+
+from egp_jax import runs, train
+from experiments import results
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+XLA_CACHE = os.environ.get("EGP_TEST_XLA_CACHE", os.path.join(tempfile.gettempdir(), "egp_jax_test_xla_cache"))
+train.enable_compilation_cache(XLA_CACHE)
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _curve(spls, every=100):
+    return [{"step": every * (i + 1), "train_s": float(i), "eval": {"val_unseen": {"spl": s}}} for i, s in enumerate(spls)]
+
+
+@pytest.mark.parametrize("spls, expected", [
+    ([0.1, 0.3, 0.5, 0.4, 0.45, 0.42, 0.44, 0.41], True),  # best at 300 of 800
+    ([0.1, 0.3, 0.5, 0.4, 0.45, 0.51, 0.44, 0.41], True),  # best at 600 = 3/4 of 800
+    ([0.1, 0.3, 0.5, 0.4, 0.45, 0.42, 0.52, 0.41], False),  # best at 700: still improving
+    ([0.1, 0.2, 0.3, 0.4], False),
+])
+def test_converged_means_no_improvement_over_the_last_quarter(spls, expected):
+    assert results.converged(_curve(spls)) is expected
+
+
+def test_best_evaluation_takes_the_earliest_of_ties_and_respects_the_step_limit():
+    curve = _curve([0.2, 0.5, 0.5, 0.7])
+    assert results.best_evaluation(curve)["step"] == 400
+    assert results.best_evaluation(curve, max_step=350)["step"] == 200
+    assert results.best_evaluation(curve, max_step=50) is None
+
+
+@pytest.mark.parametrize("trained, expected", [(3000, 4600), (4000, 6000), (8800, 9000), (9000, None)])
+def test_budget_grows_in_evaluation_multiples_up_to_the_cap(trained, expected):
+    assert results.next_budget(results.Budget(3000, 9000), trained, eval_every=200) == expected
+
+
+def test_training_seconds_add_the_windows_of_a_log():
+    events = [{"event": "compile", "step": 1}, {"event": "train", "step": 20, "s_per_step": 0.5},
+              {"event": "eval", "step": 20}, {"event": "train", "step": 40, "s_per_step": 0.25}]
+    assert runs.training_seconds(events) == {20: 10.0, 40: 15.0}
+
+
+def test_a_difference_needs_twice_the_larger_spread():
+    assert results._difference((0.60, 0.01), (0.50, 0.02), 100, 3).endswith(": difference")
+    assert "no measurable" in results._difference((0.60, 0.06), (0.50, 0.02), 100, 3)
+    assert "one seed" in results._difference((0.60, 0.0), (0.50, 0.0), 100, 1)
+
+
+def test_unknown_tables_and_rows_are_refused_with_the_valid_names(capsys):
+    with pytest.raises(ValueError, match="valid: .*main.*tiny"):
+        results.get_table("mian")
+    with pytest.raises(SystemExit):
+        results.main(["mian"])
+    assert "valid: " in capsys.readouterr().err
+    with pytest.raises(ValueError, match="rows: random, tiny"):
+        results.get_table("tiny").row("egp")
+
+
+def test_fingerprint_ignores_the_schedule_but_not_the_model():
+    table = results.get_table("main")
+    row = table.row("synth")
+    a = results.row_config(table, row, 0)
+    assert results.fingerprint(a) == results.fingerprint(results.config_lib.override(a, ["num_iterations=5"]))
+    assert results.fingerprint(a) != results.fingerprint(results.row_config(table, row, 1))
+    assert results.fingerprint(a) != results.fingerprint(results.config_lib.override(a, ["optim.learning_rate=0.5"]))
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory) -> pathlib.Path:
+    path = tmp_path_factory.mktemp("data") / "synth_small"
+    train.prepare_dataset(results.row_config(results.get_table("tiny"), results.get_table("tiny").row("tiny"), 0,
+                                             str(path)), progress=False)
+    return path
+
+
+@pytest.fixture(scope="module")
+def finished(data_dir, tmp_path_factory):
+    base = tmp_path_factory.mktemp("table")
+    summary = results.run_table(results.get_table("tiny"), out=base / "runs", record=base / "docs",
+                                data_dir=str(data_dir), progress=False)
+    return base, summary
+
+
+def test_a_table_finishes_and_writes_records_report_and_pictures(finished):
+    base, summary = finished
+    record = json.loads((base / "docs" / "tiny" / "results.json").read_text())
+    assert set(record["seeds"]) == {"random/seed0", "tiny/seed0"}
+    assert record == json.loads((base / "runs" / "tiny" / "results.json").read_text())
+    tiny = record["seeds"]["tiny/seed0"]
+    assert tiny["iterations"] == 8 and tiny["best_step"] == 8 and tiny["converged"] is False  # the cap, said so
+    for split in ("val_seen", "val_unseen"):
+        assert 0.0 <= tiny["eval"][split]["metrics"]["success_rate"] <= 1.0
+        assert tiny["eval"][split]["num_episodes"] == 16
+        assert 0.0 <= tiny["eval"][split]["decisions"]["jump_share_of_moves"] <= 1.0
+    # The best checkpoint's evaluation repeats the training-time evaluation of that step.
+    at_best = [p for p in tiny["curve"] if p["step"] == tiny["best_step"]][0]["eval"]["val_unseen"]
+    assert at_best["spl"] == pytest.approx(tiny["eval"]["val_unseen"]["metrics"]["spl"], abs=1e-6)
+    assert record["step_seconds"]["rows"]["tiny"]["median_s"] > 0
+    assert summary["equal_time"] is not None
+    table = (base / "docs" / "tiny" / "table.md").read_text()
+    assert "At convergence" in table and "At equal training time" in table and "EGP (tiny)" in table
+    for name in ("tiny.png", "tiny_curves.png"):
+        assert (base / "docs" / "tiny" / name).read_bytes()[:8] == PNG_SIGNATURE
+
+
+def test_recorded_rows_are_not_run_again(finished, data_dir, capsys):
+    base, _ = finished
+    before = sorted(p.stat().st_mtime_ns for p in (base / "runs" / "tiny" / "tiny" / "seed0").rglob("*") if p.is_file())
+    # A fresh clone has the committed records but no run folders: nothing is trained.
+    results.run_table(results.get_table("tiny"), out=base / "fresh_runs", record=base / "docs",
+                      data_dir=str(data_dir), progress=False)
+    assert "recorded, skipped" in capsys.readouterr().err
+    assert not (base / "fresh_runs" / "tiny" / "tiny").exists()
+    after = sorted(p.stat().st_mtime_ns for p in (base / "runs" / "tiny" / "tiny" / "seed0").rglob("*") if p.is_file())
+    assert before == after
+
+
+def test_a_table_killed_mid_row_resumes_to_the_same_result(finished, data_dir, tmp_path):
+    """SIGKILL while the trained row saves its last checkpoint; the next call resumes the run
+    from the checkpoint before and records what the uninterrupted table recorded."""
+    base, _ = finished
+    driver = textwrap.dedent("""
+        import os, pathlib, signal, sys
+        from egp_jax import checkpoint, train
+        from experiments import results
+        train.enable_compilation_cache(sys.argv[3])
+        write = checkpoint.write_integrity
+        def write_or_die(step_dir, info):
+            if step_dir.parent.name == checkpoint.LATEST_DIR and step_dir.name == "8":
+                os.kill(os.getpid(), signal.SIGKILL)
+            write(step_dir, info)
+        checkpoint.write_integrity = write_or_die
+        out = pathlib.Path(sys.argv[2])
+        results.run_table(results.get_table("tiny"), out=out / "runs", record=out / "docs", data_dir=sys.argv[1],
+                          progress=False)
+    """)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.run([sys.executable, "-c", driver, str(data_dir), str(tmp_path), XLA_CACHE], env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == -9, proc.stderr[-3000:]
+    partial = json.loads((tmp_path / "docs" / "tiny" / "results.json").read_text())
+    assert set(partial["seeds"]) == {"random/seed0"}  # the finished row was recorded before the kill
+    results.run_table(results.get_table("tiny"), out=tmp_path / "runs", record=tmp_path / "docs",
+                      data_dir=str(data_dir), progress=False)
+    resumed = json.loads((tmp_path / "docs" / "tiny" / "results.json").read_text())["seeds"]
+    reference = json.loads((base / "docs" / "tiny" / "results.json").read_text())["seeds"]
+    for key in ("random/seed0", "tiny/seed0"):
+        assert resumed[key]["eval"] == reference[key]["eval"]
+    assert [p["eval"] for p in resumed["tiny/seed0"]["curve"]] == [p["eval"] for p in reference["tiny/seed0"]["curve"]]
