@@ -147,6 +147,56 @@ def default_capacity(max_decisions: int, max_degree: int = 13, top_k: int = 16) 
     return max_nodes, 2 * (max_nodes - 1)
 
 
+def capacity_at(decision: int, max_degree: int = 13, top_k: int = 16) -> tuple[int, int]:
+    """Node and edge counts that the graph cannot exceed after decision `decision`'s expansion.
+
+    The argument of `default_capacity`, stopped at the expansion of decision `decision`
+    (0-based): `1 + k1 + decision * k2` nodes and twice as many edges as non-start nodes. A
+    rollout may hold its graph in this many slots up to that decision (`pad` then widens it);
+    R2R: 14 nodes at decision 0, 122 at decision 9.
+
+    Returns:
+      (max_nodes, max_edges).
+    """
+    if decision < 0:
+        raise ValueError(f"capacity_at needs decision >= 0, got {decision}")
+    first_nodes, _ = default_capacity(0, max_degree, top_k)
+    later = min(top_k, max_degree - 1)
+    nodes = first_nodes + decision * later
+    return nodes, 2 * (nodes - 1)
+
+
+def pad(graph: PlannerGraph, max_nodes: int, max_edges: int) -> PlannerGraph:
+    """The same graph in `max_nodes` node slots and `max_edges` edge slots (at least as many as
+    it has; the new slots are padding, and the route tables' new entries are NO_ROUTE, with
+    each row's own slot as next hop).
+
+    Raises:
+      ValueError: fewer slots than the graph has.
+    """
+    n, e = graph.max_nodes, graph.max_edges
+    if max_nodes < n or max_edges < e:
+        raise ValueError(f"pad cannot shrink a graph of {n} nodes, {e} edges to {max_nodes}, {max_edges}")
+    dn, de = max_nodes - n, max_edges - e
+
+    def grow(x, amount, axes=(0,), value=0):
+        widths = [(0, amount if i in axes else 0) for i in range(x.ndim)]
+        return jnp.pad(x, widths, constant_values=value)
+
+    slots = jnp.arange(max_nodes, dtype=jnp.int32)
+    route_next = grow(graph.route_next, dn, (0, 1))
+    is_new = (slots[:, None] >= n) | (slots[None, :] >= n)
+    return graph.replace(
+        viewpoint=grow(graph.viewpoint, dn), node_mask=grow(graph.node_mask, dn), visited=grow(graph.visited, dn),
+        node_embedding=grow(graph.node_embedding, dn), step_added=grow(graph.step_added, dn),
+        edge_src=grow(graph.edge_src, de), edge_dst=grow(graph.edge_dst, de), edge_type=grow(graph.edge_type, de),
+        edge_feature=grow(graph.edge_feature, de), edge_length=grow(graph.edge_length, de),
+        edge_mask=grow(graph.edge_mask, de),
+        route_distance=grow(graph.route_distance, dn, (0, 1), NO_ROUTE),
+        route_next=jnp.where(is_new, slots[:, None], route_next),
+    )
+
+
 def init(
     max_nodes: int,
     max_edges: int,

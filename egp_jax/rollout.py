@@ -71,6 +71,12 @@ class RolloutConfig:
     route updates in batch-level rounds, only as many as the batch needs, with a hand-written
     VJP (`_batch_route_updates`). Off, every slot is scanned.
 
+    `capacity_chunks` > 1 scans a sampled rollout's decisions in that many groups, each with the
+    graph in only as many slots as it can fill by then (`decision_chunks`): the early decisions'
+    planner, routes and supervision run on a fraction of the slots. The outputs are padded back
+    to `capacity` and equal the single-group rollout's (tested); each group compiles its own
+    decision body.
+
     `remat_decisions` rematerialises each sampled decision in the backward pass
     (`jax.checkpoint`): reverse mode then keeps a decision's inputs only, not its intermediates,
     and recomputes it. Measured with the `r2r` preset at batch 28 on the 2-core CPU
@@ -89,6 +95,25 @@ class RolloutConfig:
     supervision: Supervision = Supervision.GRAPH_NDTW
     early_exit: bool = True
     remat_decisions: bool = False
+    capacity_chunks: int = 1
+
+    def decision_chunks(self, max_degree: int) -> list[tuple[int, int, int, int]]:
+        """The sampled rollout's decisions in `capacity_chunks` groups, each scanned with the
+        graph in as many slots as it can fill by the group's last decision
+        (`graph.capacity_at`): `[(first, end, max_nodes, max_edges)]`, earlier groups longer.
+        One group is the whole rollout at `capacity`."""
+        full = self.capacity(max_degree)
+        count = max(1, min(self.capacity_chunks, self.max_decisions))
+        if count == 1:
+            return [(0, self.max_decisions, *full)]
+        sizes = [self.max_decisions // count + (i < self.max_decisions % count) for i in range(count)]
+        out, first = [], 0
+        for size in sizes:
+            end = first + size
+            nodes, edges = graph_lib.capacity_at(end - 1, max_degree, self.top_k)
+            out.append((first, end, min(nodes, full[0]), min(edges, full[1])))
+            first = end
+        return out
 
     def capacity(self, max_degree: int) -> tuple[int, int]:
         """(max_nodes, max_edges) of the agent's graph in a world of largest degree
@@ -358,7 +383,10 @@ def _decide(ctx: _Context, carry: EpisodeCarry, step: jax.Array) -> tuple[Episod
 
     key, sample_key = jax.random.split(carry.key)
     if ctx.mode is Mode.SAMPLE:
-        action = jax.random.categorical(sample_key, jax.lax.stop_gradient(logits)).astype(jnp.int32)
+        # `jax.random.categorical` (argmax of logits + Gumbel noise) with the noise drawn for the
+        # full capacity, so a graph held in fewer slots (`capacity_chunks`) samples the same.
+        noise = jax.random.gumbel(sample_key, (cfg.capacity(ctx.sim_params.max_degree)[0],))[:n]
+        action = jnp.argmax(jax.lax.stop_gradient(logits) + noise).astype(jnp.int32)
     else:
         action = jnp.argmax(logits).astype(jnp.int32)
     stop = action == current
@@ -397,13 +425,14 @@ def inactive_record(graph: PlannerGraph) -> DecisionRecord:
 
 def start_episode(
     agent: Agent, config: RolloutConfig, sim_params: SimParams, episode: EpisodeBatch,
-    h0: jax.Array, c0: jax.Array, key: jax.Array,
+    h0: jax.Array, c0: jax.Array, key: jax.Array, capacity: tuple[int, int] | None = None,
 ) -> EpisodeCarry:
-    """The carry of one episode before its first decision (unbatched), given its encoding."""
+    """The carry of one episode before its first decision (unbatched), given its encoding; the
+    graph has `capacity` (nodes, edges) slots, by default `config.capacity`."""
     feature_size = sim_params.feature_size + simulator.ANGLE_FEATURE_SIZE
     decoder = DecoderState(h=h0, c=c0, prev_action=jnp.zeros((feature_size,), jnp.float32))
     sim_state = simulator.reset(sim_params, episode)
-    max_nodes, max_edges = config.capacity(sim_params.max_degree)
+    max_nodes, max_edges = capacity or config.capacity(sim_params.max_degree)
     graph = graph_lib.init(
         max_nodes, max_edges, agent.config.node_dim, simulator.ANGLE_FEATURE_SIZE, sim_state.viewpoint,
         jnp.zeros((agent.config.node_dim,), jnp.float32),
@@ -490,7 +519,10 @@ def _rollout_batch_updates(
     """The sampled `rollout`, decisions scanned over the batch (a scan of vmapped decisions is
     the vmapped scan of `rollout_episode`), with the route updates taken out of the vmap."""
     text, h0, c0 = _encode_batch(agent, params, batch)
-    carry = jax.vmap(lambda e, h, c, k: start_episode(agent, config, sim_params, e, h, c, k))(batch, h0, c0, keys)
+    chunks = config.decision_chunks(sim_params.max_degree)
+    full_nodes, full_edges = config.capacity(sim_params.max_degree)
+    carry = jax.vmap(lambda e, h, c, k: start_episode(agent, config, sim_params, e, h, c, k, chunks[0][2:]))(
+        batch, h0, c0, keys)
 
     def decide(c, step, episode, episode_text):
         return _decide(_Context(agent, params, config, sim_params, episode, episode_text, Mode.SAMPLE), c, step)
@@ -504,8 +536,25 @@ def _rollout_batch_updates(
         decoder = _batch_route_updates(agent, params, text, batch.token_mask, sim_params, carry.decoder, pending)
         return carry._replace(decoder=decoder), record
 
-    carry, records = jax.lax.scan(step_fn, carry, jnp.arange(config.max_decisions))
+    def widen(carry: EpisodeCarry, nodes: int, edges: int) -> EpisodeCarry:
+        return carry._replace(graph=jax.vmap(lambda g: graph_lib.pad(g, nodes, edges))(carry.graph))
+
+    parts = []
+    for first, end, nodes, edges in chunks:
+        carry, records = jax.lax.scan(step_fn, widen(carry, nodes, edges), jnp.arange(first, end))
+        parts.append(_pad_records(records, full_nodes))
+    records = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
+    carry = widen(carry, full_nodes, full_edges)
     return _output(carry, jax.tree.map(lambda r: jnp.swapaxes(r, 0, 1), records))
+
+
+def _pad_records(records: DecisionRecord, max_nodes: int) -> DecisionRecord:
+    """Records [..., N'] of a graph held in N' <= `max_nodes` slots as if it had `max_nodes`:
+    the new slots are no valid action."""
+    extra = max_nodes - records.logits.shape[-1]
+    widths = [(0, 0)] * (records.logits.ndim - 1) + [(0, extra)]
+    return records.replace(logits=jnp.pad(records.logits, widths, constant_values=NEG),
+                           action_mask=jnp.pad(records.action_mask, widths))
 
 
 def _route_update_round(agent: Agent, params: Params, text: jax.Array, token_mask: jax.Array,

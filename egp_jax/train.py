@@ -52,11 +52,13 @@ from egp_jax.world import SimParams
 
 Params = Any
 BEST_SPLIT = "val_unseen"  # the best checkpoint is chosen by this split's SPL when it is evaluated
-# Fields that may change when a run is resumed: the schedule and the hardware, not the model,
-# the data or the optimisation, which would make the resumed run a different run.
+# Fields that may change when a run is resumed: the schedule, the hardware and how the rollout
+# is computed (each choice gives the same outputs and gradients, tested), not the model, the
+# data or the optimisation, which would make the resumed run a different run.
 RESUMABLE_CHANGES = (
     "num_iterations", "eval_every", "log_every", "checkpoint_every", "max_checkpoints", "devices",
     "eval_batch_size", "data.max_eval_episodes", "data.eval_splits",
+    "rollout.early_exit", "rollout.remat_decisions", "rollout.capacity_chunks",
 )
 
 

@@ -59,7 +59,8 @@ SYNTH = Config(
     name="synth",
     data=DataConfig(data_dir="data/synth", features="auto"),
     agent=SYNTH_AGENT,
-    rollout=RolloutConfig(max_decisions=10, top_k=16),
+    # Decisions in 3 groups of growing graph capacity: 1.3x per step for 2.6x the compile.
+    rollout=RolloutConfig(max_decisions=10, top_k=16, capacity_chunks=3),
     optim=OptimConfig(learning_rate=1e-3, grad_clip_norm=1.0),
     batch_size=16,
     eval_batch_size=128,

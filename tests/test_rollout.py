@@ -170,7 +170,8 @@ def test_batch_route_updates_give_the_scanned_rollout_and_its_gradient():
     """Training's rollout (the route updates in rounds outside the vmap, with a hand-written
     VJP) has the outputs, loss and gradient of the rollout that scans every update slot.
     Rematerialised decisions (`remat_decisions`, here on the reference and on a second fast run)
-    change what reverse mode stores, never what it computes; the compiled temporaries shrink
+    and decisions scanned in groups of growing capacity (`capacity_chunks`) change what reverse
+    mode stores, never what it computes; the compiled temporaries shrink
     (XLA's memory analysis: deterministic, not a timing)."""
     config = CONFIG
     _, sim_params, agent, _, batch = _setup(PolicyKind.EGP, config)
@@ -186,17 +187,25 @@ def test_batch_route_updates_give_the_scanned_rollout_and_its_gradient():
 
     ((loss, fast), grads), temp = run(config)
     ((loss_remat, _), grads_remat), temp_remat = run(dataclasses.replace(config, remat_decisions=True))
+    # Decisions in groups whose graphs have fewer slots (`capacity_chunks`) change nothing either.
+    chunked_config = dataclasses.replace(config, capacity_chunks=3)
+    assert len({c[2] for c in chunked_config.decision_chunks(sim_params.max_degree)}) == 3
+    ((loss_chunked, chunked), grads_chunked), _ = run(chunked_config)
     ((loss_ref, full), grads_ref), _ = run(dataclasses.replace(config, early_exit=False, remat_decisions=True))
     hops = np.where(full.active, full.route_hops, 0)
     assert (hops > 2).any(), "no jump with several intermediate hops: one round would do"
-    for path, a in jax.tree_util.tree_leaves_with_path(fast):
-        b = full
-        for key in path:
-            b = getattr(b, key.name)
-        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6, err_msg=jax.tree_util.keystr(path))
+    # Sums over fewer padded slots round differently in the last bits (float32), so the
+    # chunked logits agree to 1e-5; every action, target and trajectory is the same.
+    for name, out, tol in (("fast", fast, 1e-6), ("chunked", chunked, 5e-5)):
+        for path, a in jax.tree_util.tree_leaves_with_path(out):
+            b = full
+            for key in path:
+                b = getattr(b, key.name)
+            np.testing.assert_allclose(a, b, rtol=tol, atol=tol, err_msg=f"{name} {jax.tree_util.keystr(path)}")
     scale = max(float(np.max(np.abs(g))) for g in jax.tree.leaves(grads_ref))
-    for name, value, g_tree in (("fast", loss, grads), ("fast, remat", loss_remat, grads_remat)):
-        np.testing.assert_allclose(value, loss_ref, rtol=1e-6, err_msg=name)
+    for name, value, g_tree in (("fast", loss, grads), ("fast, remat", loss_remat, grads_remat),
+                                ("chunked", loss_chunked, grads_chunked)):
+        np.testing.assert_allclose(value, loss_ref, rtol=1e-5 if name == "chunked" else 1e-6, err_msg=name)
         for path, g in jax.tree_util.tree_leaves_with_path(g_tree):
             ref = grads_ref
             for key in path:
