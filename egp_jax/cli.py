@@ -37,7 +37,8 @@ def _cmd_data_stats(args):
 def _cmd_score(args):
     from egp_jax import scoring
 
-    summary = scoring.score_cli(args.connectivity, args.episodes, args.trajectories, args.per_episode)
+    summary = scoring.score_cli(args.connectivity, args.episodes, args.trajectories, args.per_episode,
+                                all_instructions=args.all_instructions)
     print(json.dumps(summary, sort_keys=True))
 
 
@@ -131,6 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", required=True)
     p.add_argument("--trajectories", required=True)
     p.add_argument("--per-episode", default=None)
+    p.add_argument("--all-instructions", action="store_true",
+                   help="score every instruction of the file, not only what the official evaluation scores")
     p.set_defaults(fn=_cmd_score)
 
     p = sub.add_parser("r4r", help="build R4R paths from an R2R split")

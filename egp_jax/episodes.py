@@ -121,6 +121,23 @@ def split_path(data_dir: str | pathlib.Path, split: str, dataset: str = "R2R") -
     return pathlib.Path(data_dir) / dataset / f"{dataset}_{split}.json"
 
 
+OFFICIAL_R2R_INSTRUCTIONS = 3  # the official R2R evaluation scores `<path_id>_0 .. _2` of every path
+
+
+def officially_scored(entry: dict) -> list[bool]:
+    """Which of an entry's instructions the official evaluation scores.
+
+    R2R's `tasks/R2R/eval.py` scores `<path_id>_0`, `_1`, `_2` of every path and ignores any
+    other instruction (one real val_seen path has a fourth); R4R's evaluation scores every
+    instruction. R4R entries are told apart by the `first_path_id` field its generator writes
+    (`egp_jax.r4r`, google-research's script).
+    """
+    n = len(entry["instructions"])
+    if "first_path_id" in entry:
+        return [True] * n
+    return [k < OFFICIAL_R2R_INSTRUCTIONS for k in range(n)]
+
+
 def instr_ids_of(entry: dict) -> list[str]:
     """The instr_ids of an entry's instructions, `"<path_id>_<k>"`."""
     return [f"{entry['path_id']}_{k}" for k in range(len(entry["instructions"]))]
@@ -180,6 +197,7 @@ class EpisodeSet:
     tokens: np.ndarray  # [N, L] int32, 0 = <PAD>
     token_mask: np.ndarray  # [N, L] bool
     has_reference: np.ndarray  # [N] bool
+    scored: np.ndarray  # [N] bool the official evaluation scores it (`officially_scored`)
     unknown_words: dict[str, int]  # word -> how many times it became <UNK>
     num_truncated: int  # instructions longer than L - 1 words, cut before <EOS>
 
@@ -280,13 +298,14 @@ def build_episodes(
     tokens = np.zeros((n, max_tokens), np.int32)
     token_mask = np.zeros((n, max_tokens), bool)
     has_reference = np.zeros(n, bool)
+    scored = np.zeros(n, bool)
     instr_ids: list[str] = []
     texts: list[str] = []
     unknown: collections.Counter[str] = collections.Counter()
     num_truncated = 0
     row = 0
     for entry, (s, indices) in zip(entries, resolved):
-        for instr_id, text in zip(instr_ids_of(entry), entry["instructions"]):
+        for instr_id, text, official in zip(instr_ids_of(entry), entry["instructions"], officially_scored(entry)):
             words = tokenize(text)
             num_truncated += len(words) > max_tokens - 1
             ids, missing = vocab.encode_tokens(words, max_tokens)
@@ -301,6 +320,7 @@ def build_episodes(
             tokens[row, : len(ids)] = ids
             token_mask[row, : len(ids)] = True
             has_reference[row] = len(indices) > 1
+            scored[row] = official
             instr_ids.append(instr_id)
             texts.append(text)
             row += 1
@@ -317,6 +337,7 @@ def build_episodes(
         tokens=tokens,
         token_mask=token_mask,
         has_reference=has_reference,
+        scored=scored,
         unknown_words=dict(unknown),
         num_truncated=num_truncated,
     )

@@ -56,8 +56,14 @@ def evaluate_split(
     max_episodes: int | None = None,
     progress: bool = True,
     mesh: jax.sharding.Mesh | None = None,
+    all_instructions: bool = False,
 ) -> SplitResult:
     """Rolls `rollout_fn` out over a split in jitted batches and scores it (not jittable).
+
+    Every episode is rolled out and written to the submission; the summary averages over the
+    episodes the official evaluation scores (`EpisodeSet.scored`: on R2R the first three
+    instructions of each path, so real val_seen counts 1,020 of its 1,021), or over all of them
+    with `all_instructions`; `num_unscored` says how many were left out.
 
     Every batch has `batch_size` rows (the last one padded with copies of row 0 whose results
     are discarded), so the split compiles once; see the module docstring for what is traced.
@@ -94,8 +100,7 @@ def evaluate_split(
             dataset.world.viewpoint_ids, [episodes.instr_ids[i] for i in rows], episodes.scan[rows], traj
         )
     per_episode = {k: np.concatenate(v) for k, v in per.items()}
-    has_ref = episodes.has_reference[:n]
-    summary = _summarize(per_episode, has_ref)
+    summary = _summarize(per_episode, episodes.has_reference[:n], None if all_instructions else episodes.scored[:n])
     return SplitResult(split=split, summary=summary, per_episode=per_episode, submission=submission)
 
 
@@ -119,10 +124,13 @@ def _score_batch(rollout_fn: RolloutFn, sim_params: SimParams, batch: EpisodeBat
     return fn(rollout_fn, sim_params, batch, key)
 
 
-def _summarize(per_episode: dict[str, np.ndarray], has_reference: np.ndarray) -> dict[str, float]:
+def _summarize(per_episode: dict[str, np.ndarray], has_reference: np.ndarray,
+               scored: np.ndarray | None = None) -> dict[str, float]:
     m = metrics_lib.EpisodeMetrics(**{f.name: per_episode[f.name] for f in dataclasses.fields(metrics_lib.EpisodeMetrics)})
-    summary = metrics_lib.summarize(m, has_reference)
+    scored = np.ones_like(has_reference) if scored is None else scored
+    summary = metrics_lib.summarize(m, has_reference & scored)
     summary["num_without_reference"] = int((~has_reference).sum())
+    summary["num_unscored"] = int((~scored).sum())
     known = {f.name for f in dataclasses.fields(metrics_lib.EpisodeMetrics)}
     for name, value in per_episode.items():
         if name in known:

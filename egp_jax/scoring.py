@@ -9,10 +9,12 @@ distances are the World's exact float64 shortest-path tables.
 Validation rejects what the official evaluation rejects (a trajectory that does not start at the
 episode's start, a move between distinct viewpoints that are not adjacent, an unknown viewpoint,
 a missing instr_id) and, where the official code silently skips, also a repeated instr_id and an
-instr_id that is not in the episodes. Differences from the official code, on purpose: every
-instruction of an entry is expected (the official code assumes exactly three per path, which
-drops the fourth instruction that one val_seen path has), and each trajectory step must be a
-`[viewpoint_id, heading, elevation]` triple as the format says.
+instr_id that is not in the episodes. What is scored is what the official evaluation scores: on
+R2R `<path_id>_0..2` of every path, so the fourth instruction of one real val_seen path is
+ignored (checked if submitted, and counted in `num_ignored`); on R4R every instruction;
+`all_instructions` scores every episode of the file instead (real val_seen: 1,021 rather than
+1,020). Each trajectory step must be a `[viewpoint_id, heading, elevation]` triple as the
+format says.
 """
 from __future__ import annotations
 
@@ -23,7 +25,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from egp_jax.episodes import EpisodeSet, instr_ids_of, load_r2r_entries, resolve_path, validate_entries
+from egp_jax.episodes import (
+    EpisodeSet, instr_ids_of, load_r2r_entries, officially_scored, resolve_path, validate_entries,
+)
 from egp_jax.errors import DataError, SubmissionError, read_json
 from egp_jax.metrics import SUCCESS_DISTANCE
 from egp_jax.world import World, load_world
@@ -127,20 +131,21 @@ def trajectory_ids(world: World, scan: int, trajectory: np.ndarray, mask: np.nda
 
 def _references(
     world: World, episodes: list[dict] | EpisodeSet, source: str
-) -> list[tuple[str, int, list[int]]]:
-    """(instr_id, scan index, reference path indices) for every episode."""
+) -> list[tuple[str, int, list[int], bool]]:
+    """(instr_id, scan index, reference path indices, officially scored) for every episode."""
     if isinstance(episodes, EpisodeSet):
         if episodes.scan.size and int(episodes.scan.max()) >= world.num_scans:
             raise DataError(f"{episodes.source}: episodes index scans the world does not hold")
         return [
-            (instr_id, int(s), [int(v) for v in p[m]])
-            for instr_id, s, p, m in zip(episodes.instr_ids, episodes.scan, episodes.path, episodes.path_mask)
+            (instr_id, int(s), [int(v) for v in p[m]], bool(scored))
+            for instr_id, s, p, m, scored in zip(
+                episodes.instr_ids, episodes.scan, episodes.path, episodes.path_mask, episodes.scored)
         ]
     validate_entries(episodes, source)
     out = []
     for i, entry in enumerate(episodes):
         s, path = resolve_path(entry, world, f"{source}: entry {i} (path_id {entry['path_id']})")
-        out.extend((instr_id, s, path) for instr_id in instr_ids_of(entry))
+        out.extend((instr_id, s, path, scored) for instr_id, scored in zip(instr_ids_of(entry), officially_scored(entry)))
     return out
 
 
@@ -150,10 +155,13 @@ def validate_submission(
     submission: list[dict],
     source: str = "<submission>",
     episodes_source: str = "<episodes>",
+    all_instructions: bool = False,
 ) -> dict[str, list[int]]:
     """Checks a submission against the episodes; returns instr_id -> viewpoint indices.
 
-    Works for splits without references (test): only starts and moves are checked.
+    Works for splits without references (test): only starts and moves are checked. Every
+    episode the official evaluation scores must be present (`episodes.officially_scored`), or
+    every episode with `all_instructions`; a submitted episode outside that set is checked too.
 
     Raises:
       SubmissionError: malformed entries, a repeated or unknown instr_id, missing instr_ids
@@ -161,14 +169,16 @@ def validate_submission(
         episode's start, a move between distinct viewpoints that are not adjacent.
       DataError: episodes that do not resolve in `world`.
     """
-    return _validate(world, _references(world, episodes, episodes_source), submission, source)
+    references = _references(world, episodes, episodes_source)
+    return _validate(world, references, submission, source, all_instructions)
 
 
 def _validate(
-    world: World, references: list[tuple[str, int, list[int]]], submission: list[dict], source: str
+    world: World, references: list[tuple[str, int, list[int], bool]], submission: list[dict], source: str,
+    all_instructions: bool,
 ) -> dict[str, list[int]]:
     check_submission(submission, source)
-    expected = {instr_id: (s, path) for instr_id, s, path in references}
+    expected = {instr_id: (s, path) for instr_id, s, path, _ in references}
     seen: set[str] = set()
     repeated: list[str] = []
     unknown: list[str] = []
@@ -185,10 +195,11 @@ def _validate(
         raise SubmissionError(
             f"{source}: {len(unknown)} instr_ids are not episodes of this split: {_listing(unknown)}"
         )
-    missing = [instr_id for instr_id, _, _ in references if instr_id not in seen]
+    required = [instr_id for instr_id, _, _, scored in references if scored or all_instructions]
+    missing = [instr_id for instr_id in required if instr_id not in seen]
     if missing:
         raise SubmissionError(
-            f"{source}: trajectories not provided for {len(missing)} of {len(references)} instr_ids: "
+            f"{source}: trajectories not provided for {len(missing)} of {len(required)} instr_ids: "
             f"{_listing(missing)}"
         )
     out: dict[str, list[int]] = {}
@@ -287,8 +298,14 @@ def score_submission(
     submission: list[dict],
     source: str = "<submission>",
     episodes_source: str = "<episodes>",
+    all_instructions: bool = False,
 ) -> tuple[dict[str, float], list[dict]]:
     """Validates and scores a submission (NumPy float64, not jittable).
+
+    Scores the episodes the official evaluation scores (R2R: `<path_id>_0..2` of every path;
+    R4R: every instruction; `episodes.officially_scored`), or every episode with
+    `all_instructions`. Submitted episodes of the split outside that set are checked but not
+    scored: `summary["num_ignored"]` counts them.
 
     Args:
       world: holds every scan of the episodes (exact float64 distances).
@@ -298,26 +315,30 @@ def score_submission(
       episodes_source: the episodes' name in error messages.
 
     Returns:
-      summary: `egp_jax.metrics.SUMMARY_KEYS` -> means over instructions (rates as fractions).
-      per_episode: one dict per episode, in episode order, with `instr_id` and its scores.
+      summary: `egp_jax.metrics.SUMMARY_KEYS` -> means over the scored instructions (rates as
+        fractions), and `num_ignored`.
+      per_episode: one dict per scored episode, in episode order, with `instr_id` and its scores.
 
     Raises:
       SubmissionError: see `validate_submission`.
       DataError: episodes without a reference path (the test split cannot be scored).
     """
     references = _references(world, episodes, episodes_source)
-    no_reference = [instr_id for instr_id, _, path in references if len(path) < 2]
+    no_reference = [instr_id for instr_id, _, path, _ in references if len(path) < 2]
     if no_reference:
         raise DataError(
             f"{episodes_source}: {len(no_reference)} episodes have no reference path (test split?) "
             f"and cannot be scored: {_listing(no_reference)}"
         )
-    trajectories = _validate(world, references, submission, source)
+    trajectories = _validate(world, references, submission, source, all_instructions)
     per_episode = []
-    for instr_id, s, path in references:
-        scores = score_episode(world.distances[s], trajectories[instr_id], path)
-        per_episode.append({"instr_id": instr_id, **scores})
-    return summarize_scores(per_episode), per_episode
+    for instr_id, s, path, scored in references:
+        if scored or all_instructions:
+            scores = score_episode(world.distances[s], trajectories[instr_id], path)
+            per_episode.append({"instr_id": instr_id, **scores})
+    summary = summarize_scores(per_episode)
+    summary["num_ignored"] = len(trajectories) - len(per_episode)
+    return summary, per_episode
 
 
 def summarize_scores(per_episode: list[dict]) -> dict[str, float]:
@@ -346,6 +367,7 @@ def score_cli(
     episodes_path: str | pathlib.Path,
     trajectories_path: str | pathlib.Path,
     per_episode_path: str | pathlib.Path | None = None,
+    all_instructions: bool = False,
 ) -> dict[str, float]:
     """`egp score`: scores a trajectory file against an R2R/R4R split (not jittable).
 
@@ -359,7 +381,8 @@ def score_cli(
     world = load_world(connectivity_dir, {e["scan"] for e in entries})
     submission = read_submission(trajectories_path)
     summary, per_episode = score_submission(
-        world, entries, submission, source=str(trajectories_path), episodes_source=str(episodes_path)
+        world, entries, submission, source=str(trajectories_path), episodes_source=str(episodes_path),
+        all_instructions=all_instructions,
     )
     if per_episode_path is not None:
         pathlib.Path(per_episode_path).write_text(json.dumps(per_episode, indent=1), encoding="utf-8")

@@ -96,6 +96,12 @@ class Table:
     overrides: tuple[str, ...] = ()  # applied to every trained row
     metrics: tuple[str, ...] = ("TL", "NE", "SR", "OSR", "SPL", "nDTW")
     data_note: str = ""
+    prepare: Callable[[str | None], None] | None = None  # builds the data folder if missing
+
+    @property
+    def score_split(self) -> str:
+        """The split whose SPL picks the best checkpoint (as `train` does)."""
+        return SCORE_SPLIT if SCORE_SPLIT in self.splits else self.splits[-1]
 
     def row(self, name: str) -> Row:
         for r in self.rows:
@@ -116,6 +122,58 @@ TABLES: dict[str, Table] = {
         baseline="synth_local",
         data_note="the embedded benchmark, `data/synth` (generated with seed 0, size default)",
     ),
+    "r2r_novision": Table(
+        name="r2r_novision",
+        title="EGP against the local baseline on real R2R without image features",
+        rows=(
+            Row("random", "random agent", reference="random"),
+            Row("r2r_cpu_local", "local baseline (r2r_cpu_local)", config="r2r_cpu_local", budget=Budget(4000, 16000)),
+            Row("r2r_cpu", "EGP (r2r_cpu)", config="r2r_cpu", budget=Budget(4000, 12000)),
+        ),
+        baseline="r2r_cpu_local",
+        data_note=("real R2R (`../shared/data`: the 90 Matterport3D graphs, the R2R train / val_seen / val_unseen "
+                   "instructions, the 991-word train vocabulary), angle features only (`features=none`); val_seen is "
+                   "scored as the official evaluation does (path_id_0..2)"),
+    ),
+    "r4r_novision": Table(
+        name="r4r_novision",
+        title="EGP against the local baseline on R4R (built from real R2R) without image features",
+        rows=(
+            Row("random", "random agent", reference="random", seeds=2),
+            Row("r4r_cpu_local", "local baseline (r4r_cpu_local)", config="r4r_cpu_local", seeds=2,
+                budget=Budget(4000, 12000)),
+            Row("r4r_cpu", "EGP (r4r_cpu)", config="r4r_cpu", seeds=2, budget=Budget(4000, 12000)),
+        ),
+        baseline="r4r_cpu_local",
+        overrides=("data.max_eval_episodes=2000",),
+        metrics=("TL", "NE", "SR", "SPL", "nDTW", "SDTW", "CLS"),
+        data_note=("R4R built by `egp r4r` from real R2R into `data/r4r/R4R/` (train 233,532 / val_seen 1,035 / "
+                   "val_unseen 45,234 instructions), the real graphs and vocabulary, angle features only; val_seen "
+                   "whole, val_unseen its first 2,000 instructions in file order (path ids ascending)"),
+        prepare=lambda data_dir: prepare_r4r(pathlib.Path(data_dir or "data/r4r")),
+    ),
+    "real_features": Table(
+        name="real_features",
+        title="The feature path end to end: real EfficientNet-B4 features against none, on the three scans that have them",
+        rows=(
+            Row("random", "random agent", reference="random"),
+            Row("features_none", "EGP, no features", config="r2r_cpu", seeds=3, budget=Budget(300, 900),
+                overrides=("data.features=none",)),
+            Row("features_b4", "EGP, EfficientNet-B4 features (1,792-d)", config="r2r_cpu", seeds=3,
+                budget=Budget(300, 900), overrides=("data.features=../shared/data/features_3scans/efficientnet_b4_3scans.npz",)),
+        ),
+        baseline="features_none",
+        splits=("val_seen",),
+        data_dir="data/real_features",
+        overrides=('data.eval_splits=["val_seen"]', "data.vocab=../shared/data/vocab/train_vocab.txt",
+                   "data.connectivity_dir=../shared/data/connectivity", "eval_every=50", "checkpoint_every=50",
+                   "log_every=10", "eval_batch_size=64"),
+        data_note=("the 12 R2R train paths (36 instructions) on the three scans with real features "
+                   "(`../shared/data/features_3scans`), trained on and evaluated on the same episodes (`val_seen` "
+                   "here is a copy of the train file): a check that the feature path carries information, not a "
+                   "generalisation result"),
+        prepare=lambda data_dir: prepare_real_features(pathlib.Path(data_dir or "data/real_features")),
+    ),
     # The runner's own test table (tests/test_results.py): two rows, one seed, a few steps.
     "tiny": Table(
         name="tiny",
@@ -128,6 +186,36 @@ TABLES: dict[str, Table] = {
         data_note="`data/synth_small`",
     ),
 }
+
+
+SHARED_DATA = pathlib.Path("../shared/data")
+
+
+def prepare_r4r(target: pathlib.Path, shared: pathlib.Path = SHARED_DATA) -> None:
+    """Builds R4R's train, val_seen and val_unseen from real R2R into `target/R4R/` (skipping
+    files already there): the `egp r4r` command, split by split."""
+    from egp_jax import r4r
+
+    for split in ("train", "val_seen", "val_unseen"):
+        out = target / "R4R" / f"R4R_{split}.json"
+        if out.is_file():
+            continue
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_suffix(".json.tmp")
+        counts = r4r.r4r_cli(shared / "connectivity", shared / "R2R" / f"R2R_{split}.json", tmp)
+        tmp.replace(out)
+        print(f"built {out}: {counts}", file=sys.stderr)
+
+
+def prepare_real_features(target: pathlib.Path, shared: pathlib.Path = SHARED_DATA) -> None:
+    """Lays out the three-scan episodes as a data folder: `R2R_train.json` and `R2R_val_seen.json`
+    both hold the 12 train entries on the scans with real features."""
+    source = shared / "features_3scans" / "R2R_3scans.json"
+    for split in ("train", "val_seen"):
+        out = target / "R2R" / f"R2R_{split}.json"
+        if not out.is_file():
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(source.read_text())
 
 
 def get_table(name: str) -> Table:
@@ -153,13 +241,21 @@ def row_config(table: Table, row: Row, seed: int, data_dir: str | None = None) -
     return config_lib.override(cfg, sets)
 
 
+# Config fields a record's fingerprint leaves out: the schedule, the hardware, how the rollout
+# is computed (same outputs), where the data sits and what the data implies. Fixed here rather
+# than derived from `train.RESUMABLE_CHANGES`, so that recorded rows stay valid when that list
+# grows; tests/test_results.py pins the fingerprints of the main table's rows.
+FINGERPRINT_SKIP = (
+    "num_iterations", "eval_every", "log_every", "checkpoint_every", "max_checkpoints", "devices",
+    "eval_batch_size", "data.max_eval_episodes", "data.eval_splits", "data.data_dir", "agent.vocab_size",
+    "rollout.early_exit", "rollout.remat_decisions", "rollout.capacity_chunks",
+)
+
+
 def fingerprint(cfg: Config) -> str:
-    """A short hash of what makes a run this run: every config field except those a resumed run
-    may change (the schedule and the hardware, `train.RESUMABLE_CHANGES`) and the data folder's
-    path (the same data may sit elsewhere on another machine)."""
+    """A short hash of what makes a run this run: every config field but `FINGERPRINT_SKIP`."""
     flat = config_lib.flatten(cfg)
-    skip = (*train.RESUMABLE_CHANGES, "data.data_dir", "agent.vocab_size")
-    kept = {k: v for k, v in flat.items() if not any(k == f or k.startswith(f + ".") for f in skip)}
+    kept = {k: v for k, v in flat.items() if not any(k == f or k.startswith(f + ".") for f in FINGERPRINT_SKIP)}
     return hashlib.sha256(json.dumps(kept, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -181,6 +277,17 @@ def machine() -> dict[str, Any]:
 
 def _now() -> str:
     return datetime.datetime.now().astimezone().isoformat(timespec="seconds")
+
+
+def _finite(tree: Any) -> Any:
+    """`tree` with every NaN replaced by None (JSON has no NaN)."""
+    if isinstance(tree, dict):
+        return {k: _finite(v) for k, v in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return [_finite(v) for v in tree]
+    if isinstance(tree, float) and math.isnan(tree):
+        return None
+    return tree
 
 
 class Records:
@@ -209,7 +316,7 @@ class Records:
         self.save()
 
     def save(self) -> None:
-        text = json.dumps(self.data, indent=1, sort_keys=True) + "\n"
+        text = json.dumps(_finite(self.data), indent=1, sort_keys=True, allow_nan=False) + "\n"
         for path in self.paths:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_suffix(".json.tmp")
@@ -239,21 +346,21 @@ def _metrics_of(summary: dict) -> dict[str, float]:
     return {key: float(summary[key]) for _, key, _ in METRICS if key in summary}
 
 
-def best_evaluation(curve: list[dict], max_step: float = math.inf) -> dict | None:
-    """The evaluation with the highest score-split SPL among those at `step <= max_step`
+def best_evaluation(curve: list[dict], max_step: float = math.inf, split: str = SCORE_SPLIT) -> dict | None:
+    """The evaluation with the highest `split` SPL among those at `step <= max_step`
     (ties: the earliest)."""
     best = None
     for point in curve:
-        if point["step"] <= max_step and SCORE_SPLIT in point["eval"]:
-            if best is None or point["eval"][SCORE_SPLIT]["spl"] > best["eval"][SCORE_SPLIT]["spl"]:
+        if point["step"] <= max_step and split in point["eval"]:
+            if best is None or point["eval"][split]["spl"] > best["eval"][split]["spl"]:
                 best = point
     return best
 
 
-def converged(curve: list[dict]) -> bool:
-    """Whether the score-split SPL stopped improving over the last quarter of the run: its best
+def converged(curve: list[dict], split: str = SCORE_SPLIT) -> bool:
+    """Whether the `split` SPL stopped improving over the last quarter of the run: its best
     evaluation lies within the first `CONVERGED_FRACTION` of the steps trained."""
-    best = best_evaluation(curve)
+    best = best_evaluation(curve, split=split)
     return best is not None and best["step"] <= CONVERGED_FRACTION * curve[-1]["step"]
 
 
@@ -265,8 +372,9 @@ def next_budget(budget: Budget, trained: int, eval_every: int) -> int | None:
     return min(max(grown, trained + eval_every), budget.max_iterations)
 
 
-def train_to_convergence(cfg: Config, run_dir: pathlib.Path, budget: Budget, progress: bool = True) -> dict:
-    """Trains (or resumes) `cfg` in `run_dir`, growing the budget until `converged`."""
+def train_to_convergence(cfg: Config, run_dir: pathlib.Path, budget: Budget, progress: bool = True,
+                         split: str = SCORE_SPLIT) -> dict:
+    """Trains (or resumes) `cfg` in `run_dir`, growing the budget until `converged` on `split`."""
     iterations = budget.iterations
     if (run_dir / runs.CONFIG_FILE).is_file():  # an earlier, interrupted call may have grown the budget
         iterations = max(iterations, runs.read_run_config(run_dir).num_iterations)
@@ -280,13 +388,13 @@ def train_to_convergence(cfg: Config, run_dir: pathlib.Path, budget: Budget, pro
         if last_eval < iterations or not (run_dir / "eval").is_dir():
             train.train(cfg, run_dir=run_dir, resume=True, progress=progress)
         curve = eval_curve(runs.read_events(run_dir))
-        if converged(curve):
+        if converged(curve, split):
             return {"converged": True, "iterations": iterations, "seconds": time.time() - start}
         grown = next_budget(budget, iterations, cfg.eval_every)
         if grown is None:
             print(f"{run_dir}: not converged at the cap of {iterations} iterations", file=sys.stderr)
             return {"converged": False, "iterations": iterations, "seconds": time.time() - start}
-        print(f"{run_dir}: best {SCORE_SPLIT} SPL in the last quarter; extending to {grown} iterations", file=sys.stderr)
+        print(f"{run_dir}: best {split} SPL in the last quarter; extending to {grown} iterations", file=sys.stderr)
         iterations = grown
 
 
@@ -320,8 +428,8 @@ def decision_summary(result: evaluate.SplitResult) -> dict[str, float]:
         "jump_share_of_moves": float(jumps.sum() / total_moves),
         "backtrack_share_of_moves": float(backtracks.sum() / total_moves),
         "episodes_with_jump": float(jumped.mean()),
-        "sr_with_jump": float(success[jumped].mean()) if jumped.any() else float("nan"),
-        "sr_without_jump": float(success[~jumped].mean()) if (~jumped).any() else float("nan"),
+        "sr_with_jump": float(success[jumped].mean()) if jumped.any() else None,
+        "sr_without_jump": float(success[~jumped].mean()) if (~jumped).any() else None,
         "graph_overflows": int(np.sum(per["graph_overflow"])),
     }
 
@@ -331,7 +439,7 @@ def run_trained_seed(table: Table, row: Row, seed: int, out_dir: pathlib.Path, d
     cfg = row_config(table, row, seed, data_dir)
     run_dir = out_dir / row.name / f"seed{seed}"
     wall = time.time()
-    status = train_to_convergence(cfg, run_dir, row.budget, progress=progress)
+    status = train_to_convergence(cfg, run_dir, row.budget, progress=progress, split=table.score_split)
     events = runs.read_events(run_dir)
     curve = eval_curve(events)
     best = evaluate_best(run_dir, table.splits, progress=progress)
@@ -467,7 +575,7 @@ def summarize(table: Table, records: Records) -> dict:
         equal = {"budget_seconds": budget_s, "rows": {}}
         for r in trained:
             max_step = budget_s / rows_out[r.name]["step_seconds"]
-            picks = [best_evaluation(rec["curve"], max_step) for rec in
+            picks = [best_evaluation(rec["curve"], max_step, table.score_split) for rec in
                      (records.data["seeds"][f"{r.name}/seed{s}"] for s in range(r.seeds))]
             equal["rows"][r.name] = {
                 "max_step": max_step, "steps": [p["step"] for p in picks],
@@ -521,7 +629,7 @@ def format_report(table: Table, records: Records, summary: dict) -> str:
         return (f"{_seeds(len(r['seeds']))}; best at step {r['best_step'][0]:.0f} ± {r['best_step'][1]:.0f} of "
                 f"{r['iterations']}{time_s}; {conv_flags}")
 
-    block("At convergence (each seed's best checkpoint by val_unseen SPL)", conv, conv_extra)
+    block(f"At convergence (each seed's best checkpoint by {table.score_split} SPL)", conv, conv_extra)
     eq = summary["equal_time"]
     if eq is not None:
         lines.append(f"Equal training time: {eq['budget_seconds'] / 60:.1f} min of training per agent "
@@ -621,7 +729,7 @@ def plot_curves(table: Table, records: Records, summary: dict, out_path: pathlib
         step_s = summary["rows"][row.name].get("step_seconds")
         for k, rec in sorted((k, r) for k, r in records.data["seeds"].items() if k.startswith(row.name + "/")):
             steps = np.array([p["step"] for p in rec["curve"]])
-            spl = np.array([100 * p["eval"][SCORE_SPLIT]["spl"] for p in rec["curve"]])
+            spl = np.array([100 * p["eval"][table.score_split]["spl"] for p in rec["curve"]])
             label = row.label if rec["seed"] == 0 else None
             ax_it.plot(steps, spl, color=f"C{i}", lw=1, marker="o", ms=2, alpha=0.8, label=label)
             seconds = steps * step_s if step_s else np.array([p["train_s"] for p in rec["curve"]])
@@ -629,7 +737,7 @@ def plot_curves(table: Table, records: Records, summary: dict, out_path: pathlib
     ax_it.set_xlabel("iterations")
     ax_t.set_xlabel("training time, min (iterations × step time measured side by side)")
     for ax in (ax_it, ax_t):
-        ax.set_ylabel(f"{SCORE_SPLIT} SPL, %")
+        ax.set_ylabel(f"{table.score_split} SPL, %")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.suptitle(f"{table.name}: learning curves, one line per seed", fontsize=10)
@@ -679,6 +787,8 @@ def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, o
         for name in only:
             table.row(name)  # raises for an unknown row
     out_dir = out / table.name
+    if table.prepare is not None and not report_only:
+        table.prepare(data_dir or table.data_dir)
     dirs = [out_dir] + ([record / table.name] if record is not None else [])
     records = Records(table, [d / "results.json" for d in reversed(dirs)])
     if not report_only:

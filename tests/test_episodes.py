@@ -202,6 +202,8 @@ def test_real_splits_load(shared_data):
         assert len({i.split("_")[0] for i in episodes.instr_ids}) == num_paths
         assert len(set(episodes.scan.tolist())) == num_scans
         assert len(set(episodes.instr_ids)) == num_instructions
+        # The official evaluation scores <path_id>_0..2: 1,020 of val_seen's 1,021 instructions.
+        assert int(episodes.scored.sum()) == 3 * num_paths, split
         assert np.all(episodes.token_mask[:, 0]) and np.all(episodes.tokens[:, 0] != 0)
         lengths = episodes.token_mask.sum(axis=1)
         assert np.all(episodes.tokens[np.arange(len(episodes)), lengths - 1] == vocab.eos_id)

@@ -157,3 +157,11 @@ def test_a_table_killed_mid_row_resumes_to_the_same_result(finished, data_dir, t
     for key in ("random/seed0", "tiny/seed0"):
         assert resumed[key]["eval"] == reference[key]["eval"]
     assert [p["eval"] for p in resumed["tiny/seed0"]["curve"]] == [p["eval"] for p in reference["tiny/seed0"]["curve"]]
+
+
+def test_the_main_tables_fingerprints_are_stable():
+    """Recorded rows are found by these hashes: a change here makes every committed row of the
+    main table look unfinished (migrate docs/results/main/results.json along with it)."""
+    table = results.get_table("main")
+    assert [results.fingerprint(results.row_config(table, table.row(name), 0)) for name in ("synth_local", "synth")] == [
+        "e2e1e6c42ff59c31", "95a2c9154a910fe2"]

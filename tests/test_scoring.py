@@ -136,7 +136,7 @@ def random_submission(rng, graphs, entries):
 
 
 def assert_agree(summary, per_episode, expected_summary, expected_rows, tol):
-    assert tuple(summary) == SUMMARY_KEYS
+    assert tuple(k for k in summary if k != "num_ignored") == SUMMARY_KEYS
     for key in SUMMARY_KEYS:
         assert summary[key] == pytest.approx(expected_summary[key], abs=tol), key
     assert len(per_episode) == len(expected_rows)
@@ -252,6 +252,29 @@ def test_scores_a_valid_submission(small):
     vocab = Vocabulary((PAD, UNK, EOS))
     again, _ = score_submission(world, build_episodes(entries, world, vocab), submission)
     assert again == summary
+
+
+def test_scores_what_the_official_evaluation_scores(small):
+    """R2R: only <path_id>_0..2 are scored; a fourth instruction is checked, ignored and counted,
+    and need not be submitted. `all_instructions` scores (and needs) it too. R4R entries (with
+    `first_path_id`) have every instruction scored."""
+    world, entries = small
+    entries = [dict(entries[0], instructions=["w", "x", "y", "z"]), entries[1]]
+    base = [("1_0", ["a_0", "a_1", "a_2"]), ("1_1", ["a_0", "a_1", "a_2"]), ("1_2", ["a_0", "a_1", "a_2"]),
+            ("2_0", ["b_1", "b_0"])]
+    official, rows = score_submission(world, entries, _sub(*base, ("1_3", ["a_0"])))
+    assert official["num_episodes"] == 4 and official["num_ignored"] == 1 and official["success_rate"] == 1.0
+    assert "1_3" not in [r["instr_id"] for r in rows]
+    assert score_submission(world, entries, _sub(*base))[0] == dict(official, num_ignored=0)
+    every, _ = score_submission(world, entries, _sub(*base, ("1_3", ["a_0"])), all_instructions=True)
+    assert every["num_episodes"] == 5 and every["num_ignored"] == 0 and every["nav_error"] == pytest.approx(2 / 5)
+    with pytest.raises(SubmissionError, match="not provided for 1 of 5"):
+        score_submission(world, entries, _sub(*base), all_instructions=True)
+    with pytest.raises(SubmissionError, match="a_0.*a_3|no edge"):  # an ignored entry is still checked
+        score_submission(world, entries, _sub(*base, ("1_3", ["a_0", "a_3"])))
+    r4r = [dict(entries[0], first_path_id=7, second_path_id=8), entries[1]]
+    summary, _ = score_submission(world, r4r, _sub(*base, ("1_3", ["a_0"])))
+    assert summary["num_episodes"] == 5 and summary["num_ignored"] == 0
 
 
 VALID = (("1_0", ["a_0"]), ("1_1", ["a_0"]), ("2_0", ["b_1"]))
