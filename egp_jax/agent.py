@@ -26,7 +26,7 @@ from flax import linen as nn
 from flax import struct
 
 from egp_jax.initializers import TORCH_RNN_INIT
-from egp_jax.masking import masked_softmax
+from egp_jax.masking import LARGE_NEGATIVE, masked_softmax
 from egp_jax.planner import EGPPlanner, PlannerConfig
 from egp_jax.simulator import ANGLE_FEATURE_SIZE
 
@@ -122,7 +122,7 @@ class CoGroundingDecoder(nn.Module):
 
         query = jnp.concatenate([h, text])
         logits = cand @ nn.Dense(cfg.visual_dim, use_bias=False, name="action_query")(query)
-        logits = jnp.where(candidate_mask, logits, -1e9)
+        logits = jnp.where(candidate_mask, logits, LARGE_NEGATIVE)
         stop_logit = nn.Dense(1, name="stop")(query)[0]
         new_state = DecoderState(h=h, c=c, prev_action=state.prev_action)
         return new_state, DecoderOutput(h, text, visual, logits, stop_logit, text_attn)

@@ -183,6 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from egp_jax.errors import DataError
+    from egp_jax.xla_setup import single_threaded_eigen
+
+    single_threaded_eigen()
 
     args = build_parser().parse_args(argv)
     try:

@@ -1,7 +1,7 @@
 """Navigation metrics on padded trajectories, jittable and vmappable.
 
 Semantics are those of the official R2R evaluation (Matterport3DSimulator `tasks/R2R/eval.py`)
-and of the R4R reference code (Jain et al. 2019; Ilharco et al. 2019), as fixed in DESIGN.md:
+and of the R4R reference code (Jain et al. 2019; Ilharco et al. 2019), as fixed in docs/design.md:
 
 * d is the shortest-path distance on the navigation graph, goal = last reference viewpoint;
 * NE = d(final, goal); SR = [NE < 3.0] (strict); OE = min over the trajectory of d(p, goal),

@@ -181,7 +181,7 @@ class EGPPlanner(nn.Module):
         they are zeroed before use and never reach real slots. An edge whose endpoints are not
         both real nodes is ignored. `current` must be a real slot.
       * `context`: [Dc] the agent's state r used by f_in of every GNN and by the policy, the
-        paper's [h_t; c] (DESIGN.md: decoder state and attended instruction).
+        paper's [h_t; c] (docs/design.md: decoder state and attended instruction).
 
     Output (PlannerOutput): refined node embeddings [N, Dn], logits [N] over the valid actions
     (frontier nodes and the current node, meaning STOP; LARGE_NEGATIVE elsewhere, finite so a

@@ -38,14 +38,13 @@ from egp_jax import trajectory as trajectory_lib
 from egp_jax.agent import Agent, AgentConfig, DecoderOutput, DecoderState, PolicyKind
 from egp_jax.episodes import EpisodeBatch
 from egp_jax.graph import PlannerGraph
-from egp_jax.masking import masked_log_softmax
+from egp_jax.masking import LARGE_NEGATIVE, masked_log_softmax
 from egp_jax.simulator import Observation, SimState
 from egp_jax.supervision import DtwRow, Supervision, TargetInputs
 from egp_jax.trajectory import Trajectory
 from egp_jax.world import SimParams
 
 Params = Any
-NEG = -1.0e9  # logit of an invalid action: finite, so masked log-softmax never meets inf - inf
 
 
 class Mode(enum.Enum):
@@ -79,10 +78,8 @@ class RolloutConfig:
 
     `remat_decisions` rematerialises each sampled decision in the backward pass
     (`jax.checkpoint`): reverse mode then keeps a decision's inputs only, not its intermediates,
-    and recomputes it. Measured with the `r2r` preset at batch 28 on the 2-core CPU
-    (`python -m experiments.bench.remat`, experiments/bench/README.md), the train step's compiled
-    temporaries drop 5x (2.89 -> 0.55 GiB) for a step ~8% slower and a compile ~13% longer:
-    worth it where memory bounds the batch (a GPU), off by default because here it does not.
+    and recomputes it, trading step time for memory where memory bounds the batch (a GPU);
+    experiments/bench/README.md has the measured trade.
     """
 
     max_decisions: int = 10
@@ -142,7 +139,7 @@ class RolloutConfig:
 class DecisionRecord:
     """What one decision emits (unbatched); stacked over decisions by the scan."""
 
-    logits: jax.Array  # [N] float32, NEG on invalid actions
+    logits: jax.Array  # [N] float32, LARGE_NEGATIVE on invalid actions
     action_mask: jax.Array  # [N] bool
     action: jax.Array  # [] int32 chosen slot
     target: jax.Array  # [] int32 supervision slot
@@ -363,12 +360,12 @@ def _decide(ctx: _Context, carry: EpisodeCarry, step: jax.Array) -> tuple[Episod
             {"params": ctx.params}, graph, jnp.concatenate([out.h, out.text_context]), method=Agent.plan
         )
         action_mask = plan.action_mask
-        logits = jnp.where(action_mask, plan.logits, NEG)
+        logits = jnp.where(action_mask, plan.logits, LARGE_NEGATIVE)
     else:
         cand_slot, found = jax.vmap(lambda vp: graph_lib.find_slot(graph, vp))(obs.candidates)
         found = found & obs.candidate_mask
         at = jnp.where(found, cand_slot, n)  # unfound candidates scatter out of range: dropped
-        logits = jnp.full((n,), NEG).at[at].set(out.local_logits, mode="drop").at[current].set(out.stop_logit)
+        logits = jnp.full((n,), LARGE_NEGATIVE).at[at].set(out.local_logits, mode="drop").at[current].set(out.stop_logit)
         action_mask = jnp.zeros((n,), bool).at[at].set(True, mode="drop").at[current].set(True)
 
     routes, route_masks = jax.vmap(lambda t: graph_lib.route(graph, current, t, cfg.route_hops))(slots)
@@ -416,7 +413,7 @@ def inactive_record(graph: PlannerGraph) -> DecisionRecord:
     """What a decision after the episode ended records: no valid action, nothing walked."""
     n = graph.max_nodes
     return DecisionRecord(
-        logits=jnp.full((n,), NEG), action_mask=jnp.zeros((n,), bool), action=graph.current,
+        logits=jnp.full((n,), LARGE_NEGATIVE), action_mask=jnp.zeros((n,), bool), action=graph.current,
         target=graph.current, active=jnp.zeros((), bool), stop=jnp.zeros((), bool),
         num_nodes=jnp.sum(graph.node_mask.astype(jnp.int32)), route_hops=jnp.zeros((), jnp.int32),
         action_added=graph.step_added[graph.current],
@@ -553,7 +550,7 @@ def _pad_records(records: DecisionRecord, max_nodes: int) -> DecisionRecord:
     the new slots are no valid action."""
     extra = max_nodes - records.logits.shape[-1]
     widths = [(0, 0)] * (records.logits.ndim - 1) + [(0, extra)]
-    return records.replace(logits=jnp.pad(records.logits, widths, constant_values=NEG),
+    return records.replace(logits=jnp.pad(records.logits, widths, constant_values=LARGE_NEGATIVE),
                            action_mask=jnp.pad(records.action_mask, widths))
 
 

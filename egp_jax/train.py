@@ -1,7 +1,7 @@
 """Imitation learning of the EGP (and local) agent: the jitted train step and the training loop.
 
 Training follows the paper (section 3, "Supervising imitation learning" and "Training
-objective") and DESIGN.md: student forcing (actions sampled from the policy, `Mode.SAMPLE`),
+objective") and docs/design.md: student forcing (actions sampled from the policy, `Mode.SAMPLE`),
 cross-entropy of the policy against the supervision target chosen inside the rollout
 (`config.rollout.supervision`), masked after each episode ends (`rollout.imitation_loss`), and
 Adam after gradient clipping by global norm. The whole step (rollout, targets, loss, gradient,

@@ -22,6 +22,7 @@ from egp_jax import graph as graph_lib
 from egp_jax.graph import PlannerGraph
 from egp_jax.masking import masked_log_softmax
 from egp_jax.planner import EGPPlanner, PlannerConfig
+from egp_jax.xla_setup import single_threaded_eigen
 
 FEATURE_DIM, EDGE_DIM, SIDE = 8, 2, 6
 MAX_NODES, MAX_EDGES = graph_lib.default_capacity(max_decisions=4, max_degree=4)
@@ -116,4 +117,5 @@ def main(argv: list[str] | None = None) -> list[float]:
 
 
 if __name__ == "__main__":
+    single_threaded_eigen()
     main()

@@ -49,6 +49,7 @@ import numpy as np
 from egp_jax import config as config_lib
 from egp_jax import evaluate, parallel, runs, train
 from egp_jax.config import Config
+from egp_jax.xla_setup import single_threaded_eigen
 from experiments import configs
 
 SCORE_SPLIT = "val_unseen"
@@ -842,4 +843,5 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
+    single_threaded_eigen()
     main()

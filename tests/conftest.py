@@ -5,9 +5,12 @@ Rank promotion raises so that silent broadcasting bugs fail loudly (as equinox's
 import os
 import pathlib
 
-import egp_jax  # noqa: F401  (sets XLA_FLAGS before the backend starts)
-import jax
-import pytest
+from egp_jax.xla_setup import single_threaded_eigen
+
+single_threaded_eigen()  # before the backend starts; the tests' subprocesses inherit it
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 

@@ -1,4 +1,5 @@
-"""The reusable invariant checker of STYLE.md, for every graph op and model that reads a PlannerGraph.
+"""The reusable invariant checker for every graph op and model that reads a PlannerGraph
+(docs/design.md, "Padding and masking rules").
 
   * `assert_padding_invariant`: more padding (larger N, E, filled with garbage) leaves outputs
     on the real slots unchanged;

@@ -4,7 +4,7 @@ The reference below transcribes the official formulas in plain Python over netwo
 built straight from the connectivity JSON, as Matterport3DSimulator `tasks/R2R/utils.py`
 (`load_nav_graphs`) and `tasks/R2R/eval.py` do, with nDTW / SDTW / CLS as in google-research
 `r4r/dtw.py` and `r4r/cls.py` on the trajectory with consecutive repeats removed, and success
-strict (< 3.0) as DESIGN.md fixes it.
+strict (< 3.0) as docs/design.md fixes it.
 """
 import json
 import math

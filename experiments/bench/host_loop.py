@@ -40,7 +40,8 @@ from egp_jax import graph as graph_lib
 from egp_jax.agent import Agent, DecoderState, PolicyKind
 from egp_jax.episodes import EpisodeBatch
 from egp_jax.graph import EdgeType, PlannerGraph
-from egp_jax.rollout import NEG, RolloutConfig, RolloutOutput
+from egp_jax.masking import LARGE_NEGATIVE
+from egp_jax.rollout import RolloutConfig, RolloutOutput
 from egp_jax.simulator import ANGLE_FEATURE_SIZE
 from egp_jax.supervision import SUCCESS_DISTANCE, Supervision
 from egp_jax.trajectory import Trajectory
@@ -359,7 +360,7 @@ class HostNetwork:
                     current=current, overflow=jnp.zeros((), bool), num_dropped=jnp.zeros((), jnp.int32),
                 )
                 out = agent.apply({"params": params}, graph, jnp.concatenate([h, text_context]), method=Agent.plan)
-                return jnp.where(out.action_mask, out.logits, NEG)
+                return jnp.where(out.action_mask, out.logits, LARGE_NEGATIVE)
 
             return jax.vmap(one)(node_mask, visited, node_embedding, edge_src, edge_dst, edge_type, edge_feature,
                                  edge_mask, current, h, text_context)
@@ -397,7 +398,7 @@ class HostLoopRollout:
     def __call__(self, params: Params, batch: EpisodeBatch, targets: bool = True) -> RolloutOutput:
         """Rolls out a batch greedily; returns NumPy arrays in the jitted rollout's output type.
 
-        Entries of decisions after an episode ended are NEG logits, False masks and zeros (the
+        Entries of decisions after an episode ended are LARGE_NEGATIVE logits, False masks and zeros (the
         jitted rollout computes them on the frozen state; compare where `active`).
 
         Args:
@@ -432,7 +433,7 @@ class HostLoopRollout:
             dtw[b : b + 1] = _dtw_extend(dtw[b : b + 1], world.distances[scan[b], viewpoint[b], ep.path[b]][None],
                                          ep.path_mask[b][None])
 
-        out_logits = np.full((bsz, t_max, n), NEG, np.float32)
+        out_logits = np.full((bsz, t_max, n), LARGE_NEGATIVE, np.float32)
         out_mask = np.zeros((bsz, t_max, n), bool)
         out = {k: np.zeros((bsz, t_max), np.int32) for k in ("action", "target", "num_nodes", "route_hops", "action_added")}
         out_active = np.zeros((bsz, t_max), bool)

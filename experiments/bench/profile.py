@@ -35,6 +35,7 @@ import numpy as np
 from egp_jax import train as train_lib
 from egp_jax.masking import masked_log_softmax
 from egp_jax.planner import EGPPlanner
+from egp_jax.xla_setup import single_threaded_eigen
 from experiments.bench import run as bench
 from experiments.configs import R2R
 
@@ -201,4 +202,5 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
+    single_threaded_eigen()
     main()

@@ -27,6 +27,7 @@ from collections.abc import Sequence
 import jax
 
 from egp_jax import train as train_lib
+from egp_jax.xla_setup import single_threaded_eigen
 from experiments.bench import run as bench_run
 
 VARIANTS = ("plain", "remat")
@@ -107,4 +108,5 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    single_threaded_eigen()
     sys.exit(main())

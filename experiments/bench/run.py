@@ -57,6 +57,7 @@ from egp_jax.graph import NUM_EDGE_TYPES, PlannerGraph
 from egp_jax.masking import masked_log_softmax
 from egp_jax.planner import EGPPlanner
 from egp_jax.rollout import Mode
+from egp_jax.xla_setup import single_threaded_eigen
 from experiments import configs
 from experiments.bench.host_loop import HostLoopRollout
 
@@ -1076,4 +1077,5 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    single_threaded_eigen()
     raise SystemExit(main())

@@ -1,0 +1,31 @@
+"""The XLA setting of the project's own entry points, kept out of `import egp_jax`.
+
+XLA:CPU's multi-threaded Eigen pool can wedge forever on large vmapped graphs (every worker
+idle, the host blocked in `block_until_ready`; seen here intermittently on jaxlib 0.10.2, and
+reported upstream, e.g. PyAutoLabs/PyAutoFit#1528). Single-threaded Eigen avoids it at a small
+cost on CPU. The CLI (`egp`, `python -m egp_jax`), the experiment and benchmark scripts and the
+test suite call `single_threaded_eigen()` first; a program that composes the planner into its
+own model decides for itself (importing the library changes nothing global).
+"""
+from __future__ import annotations
+
+import os
+
+FLAG = "--xla_cpu_multi_thread_eigen=false"
+
+
+def single_threaded_eigen() -> bool:
+    """Appends `FLAG` to the `XLA_FLAGS` environment variable (not jittable).
+
+    XLA reads the variable when its first backend starts, so call this before the first JAX
+    computation of the process; child processes inherit it. Nothing changes when the variable
+    already sets the option, or when `EGP_KEEP_XLA_FLAGS=1` (e.g. on a GPU).
+
+    Returns:
+      Whether the flag was added.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if os.environ.get("EGP_KEEP_XLA_FLAGS") == "1" or "xla_cpu_multi_thread_eigen" in flags:
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {FLAG}".strip()
+    return True
