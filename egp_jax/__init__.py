@@ -8,8 +8,8 @@ Everything else (world and simulator, rollout, training, evaluation) lives in it
 see the README for the map. Importing the package sets nothing global; the project's own
 entry points configure XLA (`egp_jax.xla_setup`).
 """
-from egp_jax.graph import PlannerGraph
-from egp_jax.planner import EGPPlanner, PlannerConfig, PlannerOutput, PoolNorm
+from egp_jax.planning.graph import PlannerGraph
+from egp_jax.planning.planner import EGPPlanner, PlannerConfig, PlannerOutput, PoolNorm
 
 __all__ = ["EGPPlanner", "PlannerConfig", "PlannerGraph", "PlannerOutput", "PoolNorm"]
 __version__ = "0.1.0"

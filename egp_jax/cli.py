@@ -12,9 +12,11 @@ import argparse
 import json
 import sys
 
+from egp_jax import xla_setup
+
 
 def _cmd_data_synth(args):
-    from egp_jax import synth
+    from egp_jax.env import synth
 
     manifest = synth.generate(
         args.out, seed=args.seed, size=args.size, feature_size=args.feature_size, write_tsv=args.tsv,
@@ -24,7 +26,7 @@ def _cmd_data_synth(args):
 
 
 def _cmd_data_stats(args):
-    from egp_jax import data_stats
+    from egp_jax.env import stats as data_stats
 
     stats = data_stats.compute_stats(args.dir)
     other = data_stats.compute_stats(args.compare) if args.compare else None
@@ -35,7 +37,7 @@ def _cmd_data_stats(args):
 
 
 def _cmd_score(args):
-    from egp_jax import scoring
+    from egp_jax.evaluation import scoring
 
     summary = scoring.score_cli(args.connectivity, args.episodes, args.trajectories, args.per_episode,
                                 all_instructions=args.all_instructions)
@@ -43,13 +45,13 @@ def _cmd_score(args):
 
 
 def _cmd_r4r(args):
-    from egp_jax import r4r
+    from egp_jax.env import r4r
 
     print(json.dumps(r4r.r4r_cli(args.connectivity, args.r2r, args.out), sort_keys=True))
 
 
 def _cmd_agent(args):
-    from egp_jax import evaluate
+    from egp_jax.evaluation import evaluate
 
     summary = evaluate.run_reference_agent(
         args.kind, data_dir=args.data, split=args.split, out=args.out, seed=args.seed,
@@ -62,17 +64,16 @@ def _compilation_cache():
     """Persistent XLA cache: a resumed run, `eval` and `viz` reuse the training compile."""
     import os
 
-    from egp_jax import train
 
     cache = os.environ.get("EGP_COMPILATION_CACHE", os.path.expanduser("~/.cache/egp_jax/xla"))
     if cache:
-        train.enable_compilation_cache(cache)
+        xla_setup.enable_compilation_cache(cache)
 
 
 def _cmd_train(args):
     from egp_jax import config as config_lib
-    from egp_jax import train
-    from experiments import configs
+    from egp_jax import presets as configs
+    from egp_jax.training import train
 
     _compilation_cache()
 
@@ -89,7 +90,7 @@ def _cmd_train(args):
 
 
 def _cmd_eval(args):
-    from egp_jax import evaluate
+    from egp_jax.evaluation import evaluate
 
     _compilation_cache()
 

@@ -1,7 +1,7 @@
 """Typed, frozen run configurations, their JSON form and command-line overrides.
 
 A run is described by one `Config` (data, agent, rollout, optimisation). Presets live in
-`experiments/configs.py` as named `dataclasses.replace` variants; `--set a.b=value` overrides
+`egp_jax/presets.py` as named `dataclasses.replace` variants; `--set a.b=value` overrides
 any field. Configs round-trip through JSON exactly (`to_json` / `from_json`), which is how a
 run folder records what produced it.
 """
@@ -19,11 +19,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
 
-from egp_jax.agent import AgentConfig, PolicyKind
-from egp_jax.data import DataConfig
-from egp_jax.planner import PlannerConfig, PoolNorm
-from egp_jax.rollout import RolloutConfig
-from egp_jax.supervision import Supervision
+from egp_jax.agent.networks import AgentConfig, PolicyKind
+from egp_jax.agent.rollout import RolloutConfig
+from egp_jax.agent.supervision import Supervision
+from egp_jax.env.dataset import DataConfig
+from egp_jax.planning.planner import PlannerConfig, PoolNorm
 
 ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
     "relu": nn.relu, "gelu": nn.gelu, "tanh": nn.tanh, "silu": nn.silu,

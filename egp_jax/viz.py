@@ -30,11 +30,12 @@ import jax  # noqa: E402  (after the backend choice)
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from egp_jax import rollout, runs, train  # noqa: E402
-from egp_jax.agent import Agent  # noqa: E402
-from egp_jax.episodes import EpisodeBatch  # noqa: E402
-from egp_jax.rollout import Mode, RolloutConfig  # noqa: E402
-from egp_jax.world import SimParams  # noqa: E402
+from egp_jax.agent import rollout  # noqa: E402
+from egp_jax.agent.networks import Agent  # noqa: E402
+from egp_jax.agent.rollout import Mode, RolloutConfig  # noqa: E402
+from egp_jax.env.episodes import EpisodeBatch  # noqa: E402
+from egp_jax.env.world import SimParams  # noqa: E402
+from egp_jax.training import runs
 
 VISITED_COLOR = "#1f77b4"
 FRONTIER_COLOR = "#ff7f0e"
@@ -225,7 +226,7 @@ def visualize_run(
       The PNG paths.
     """
     run_dir = pathlib.Path(run_dir)
-    run = train.load_run(run_dir, [split], checkpoint=checkpoint, devices=1)
+    run = runs.load_run(run_dir, [split], checkpoint=checkpoint, devices=1)
     cfg, dataset = run.config, run.dataset
     episodes = dataset.splits[split]
     rows = np.arange(min(num_episodes, len(episodes)))

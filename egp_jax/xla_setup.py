@@ -1,15 +1,17 @@
-"""The XLA setting of the project's own entry points, kept out of `import egp_jax`.
+"""The XLA settings of the project's own entry points, kept out of `import egp_jax`.
 
 XLA:CPU's multi-threaded Eigen pool can wedge forever on large vmapped graphs (every worker
 idle, the host blocked in `block_until_ready`; seen here intermittently on jaxlib 0.10.2, and
 reported upstream, e.g. PyAutoLabs/PyAutoFit#1528). Single-threaded Eigen avoids it at a small
 cost on CPU. The CLI (`egp`, `python -m egp_jax`), the experiment and benchmark scripts and the
 test suite call `single_threaded_eigen()` first; a program that composes the planner into its
-own model decides for itself (importing the library changes nothing global).
+own model decides for itself (importing the library changes nothing global). The same entry
+points turn on JAX's persistent compilation cache (`enable_compilation_cache`).
 """
 from __future__ import annotations
 
 import os
+import pathlib
 
 FLAG = "--xla_cpu_multi_thread_eigen=false"
 
@@ -29,3 +31,17 @@ def single_threaded_eigen() -> bool:
         return False
     os.environ["XLA_FLAGS"] = f"{flags} {FLAG}".strip()
     return True
+
+
+def enable_compilation_cache(cache_dir: str | pathlib.Path) -> None:
+    """Turns on JAX's persistent compilation cache in `cache_dir` (not jittable).
+
+    The rollout's compile takes tens of seconds on a CPU; with the cache, a resumed run, an
+    evaluation or a second process compiling the same program loads it from disk instead.
+    Call before the first compile of the process.
+    """
+    import jax
+
+    pathlib.Path(cache_dir).mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(cache_dir))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

@@ -3,7 +3,7 @@
 `GoalFinder` encodes raw node features with its own Dense layer, writes them into the
 PlannerGraph, plans with EGPPlanner on a context vector built from a query, and is trained to
 pick the frontier node whose raw feature the query describes. The graphs are explored grids built
-with the pure graph updates of egp_jax.graph.
+with the pure graph updates of egp_jax.planning.graph.
 
 Run: python -m experiments.compose_planner [--steps 60] [--batch 16]
 """
@@ -18,10 +18,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from egp_jax import graph as graph_lib
-from egp_jax.graph import PlannerGraph
-from egp_jax.masking import masked_log_softmax
-from egp_jax.planner import EGPPlanner, PlannerConfig
+from egp_jax.planning import graph as graph_lib
+from egp_jax.planning.graph import PlannerGraph
+from egp_jax.planning.masking import masked_log_softmax
+from egp_jax.planning.planner import EGPPlanner, PlannerConfig
 from egp_jax.xla_setup import single_threaded_eigen
 
 FEATURE_DIM, EDGE_DIM, SIDE = 8, 2, 6

@@ -5,7 +5,7 @@
     python -m experiments.results main --report        # rebuild the report from the records
 
 A table (`TABLES`) is a list of rows on one dataset: reference agents (evaluated per seed) and
-trained presets (`experiments.configs`, with overrides). For each trained row and seed the
+trained presets (`egp_jax.presets`, with overrides). For each trained row and seed the
 runner trains into `runs/results/<table>/<row>/seed<s>` and extends the run until it has
 converged: the best validation SPL on the table's score split (val_unseen) lies in the first
 three quarters of the evaluations so far (`converged`), growing the budget by `Budget.growth`
@@ -47,10 +47,12 @@ from typing import Any, Callable
 import numpy as np
 
 from egp_jax import config as config_lib
-from egp_jax import evaluate, parallel, runs, train
+from egp_jax import presets as configs
 from egp_jax.config import Config
+from egp_jax.evaluation import evaluate
+from egp_jax.training import parallel, runs, train
+from egp_jax.training import state as state_lib
 from egp_jax.xla_setup import single_threaded_eigen
-from experiments import configs
 
 SCORE_SPLIT = "val_unseen"
 CONVERGED_FRACTION = 0.75  # the best evaluation must lie in this first fraction of the run
@@ -195,7 +197,7 @@ SHARED_DATA = pathlib.Path("../shared/data")
 def prepare_r4r(target: pathlib.Path, shared: pathlib.Path = SHARED_DATA) -> None:
     """Builds R4R's train, val_seen and val_unseen from real R2R into `target/R4R/` (skipping
     files already there): the `egp r4r` command, split by split."""
-    from egp_jax import r4r
+    from egp_jax.env import r4r
 
     for split in ("train", "val_seen", "val_unseen"):
         out = target / "R4R" / f"R4R_{split}.json"
@@ -402,11 +404,11 @@ def train_to_convergence(cfg: Config, run_dir: pathlib.Path, budget: Budget, pro
 def evaluate_best(run_dir: pathlib.Path, splits: tuple[str, ...], progress: bool = True) -> dict:
     """Restores the run's best checkpoint and evaluates whole splits: summaries, decision
     statistics and success of episodes with and without a graph jump."""
-    run = train.load_run(run_dir, list(splits), checkpoint="best")
+    run = runs.load_run(run_dir, list(splits), checkpoint="best")
     cfg = run.config
     fn = evaluate.model_rollout_fn(run.agent, cfg.rollout, run.train_state.params,
                                    evaluate.stream_slots(cfg.eval_batch_size, run.mesh))
-    key = train.eval_key(cfg)
+    key = runs.eval_key(cfg)
     out = {}
     for split in splits:
         result = evaluate.evaluate_split(fn, run.dataset, split, batch_size=cfg.eval_batch_size, key=key,
@@ -491,18 +493,18 @@ def measure_step_times(table: Table, rows: list[Row], out_dir: pathlib.Path, dat
         cfg = row_config(table, row, 0, data_dir)
         run_dir = out_dir / row.name / "seed0"
         try:
-            loaded = train.load_run(run_dir, [cfg.data.train_split], checkpoint="latest")
+            loaded = runs.load_run(run_dir, [cfg.data.train_split], checkpoint="latest")
             cfg, dataset, state, mesh = loaded.config, loaded.dataset, loaded.train_state, loaded.mesh
         except (FileNotFoundError, ValueError):
             dataset = train.prepare_dataset(cfg, progress=False)
-            cfg = train.effective_config(cfg, dataset)
+            cfg = state_lib.effective_config(cfg, dataset)
             mesh = parallel.make_mesh(cfg.devices)
-            state = train.fresh_train_state(cfg, dataset, mesh)
+            state = state_lib.fresh_train_state(cfg, dataset, mesh)
         # The same jitted step as training (cached on agent, configs and mesh): no new compile
         # when the row was trained in this process.
-        step_fn = train.make_train_step(train.make_agent(cfg), cfg.rollout, cfg.optim, mesh)
+        step_fn = state_lib.make_train_step(state_lib.make_agent(cfg), cfg.rollout, cfg.optim, mesh)
         split = dataset.splits[cfg.data.train_split]
-        batches = [parallel.shard_batch(split.batch(train.batch_indices(cfg.seed, 10_000 + i, len(split), cfg.batch_size)), mesh)
+        batches = [parallel.shard_batch(split.batch(state_lib.batch_indices(cfg.seed, 10_000 + i, len(split), cfg.batch_size)), mesh)
                    for i in range(steps)]
         sim_params = parallel.replicate(dataset.sim_params, mesh)
         state, metrics = step_fn(state, sim_params, batches[0])

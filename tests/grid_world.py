@@ -8,9 +8,9 @@ import functools
 
 import numpy as np
 
-from egp_jax.episodes import build_episodes
-from egp_jax.tokenizer import Vocabulary
-from egp_jax.world import FeatureTable, ScanGraph, World
+from egp_jax.env.episodes import build_episodes
+from egp_jax.env.tokenizer import Vocabulary
+from egp_jax.env.world import FeatureTable, ScanGraph, World
 
 WORDS = "walk go left right past the sofa kitchen stop at door turn into hall bedroom".split()
 

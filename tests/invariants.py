@@ -26,8 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from egp_jax import graph as graph_lib
-from egp_jax.graph import PlannerGraph
+from egp_jax.planning import graph as graph_lib
+from egp_jax.planning.graph import PlannerGraph
 
 Restrict = Callable[[Any, int, int], Any]
 

@@ -10,14 +10,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from egp_jax import rollout as rollout_lib
-from egp_jax.agent import Agent, AgentConfig
-from egp_jax.episodes import build_episodes
-from egp_jax.planner import PlannerConfig
-from egp_jax.rollout import Mode, RolloutConfig
-from egp_jax.supervision import Supervision
-from egp_jax.tokenizer import Vocabulary
-from egp_jax.world import World
+from egp_jax.agent import rollout as rollout_lib
+from egp_jax.agent.networks import Agent, AgentConfig
+from egp_jax.agent.rollout import Mode, RolloutConfig
+from egp_jax.agent.supervision import Supervision
+from egp_jax.env.episodes import build_episodes
+from egp_jax.env.tokenizer import Vocabulary
+from egp_jax.env.world import World
+from egp_jax.planning.planner import PlannerConfig
 from experiments.bench import run as bench_run
 from experiments.bench.host_loop import HostLoopRollout
 from tests import grid_world

@@ -7,10 +7,10 @@ import numpy as np
 import optax
 import pytest
 
-from egp_jax import checkpoint
-from egp_jax.checkpoint import CheckpointStore, CheckpointWarning
 from egp_jax.config import OptimConfig
-from egp_jax.train import TrainState, make_optimizer
+from egp_jax.training import checkpoint
+from egp_jax.training.checkpoint import CheckpointStore, CheckpointWarning
+from egp_jax.training.train import TrainState, make_optimizer
 
 
 def _state(seed: int) -> TrainState:

@@ -1,4 +1,4 @@
-"""Tests of egp_jax.data_stats on a small generated directory and on the real R2R data."""
+"""Tests of egp_jax.env.stats on a small generated directory and on the real R2R data."""
 import json
 import pathlib
 import re
@@ -6,7 +6,8 @@ import re
 import numpy as np
 import pytest
 
-from egp_jax import data_stats, synth
+from egp_jax.env import stats as data_stats
+from egp_jax.env import synth
 from egp_jax.errors import DataError
 
 

@@ -1,20 +1,20 @@
-"""Tests for egp_jax.episodes: the R2R/R4R reader, EpisodeSet and EpisodeBatch rows."""
+"""Tests for egp_jax.env.episodes: the R2R/R4R reader, EpisodeSet and EpisodeBatch rows."""
 import json
 
 import jax
 import numpy as np
 import pytest
 
-from egp_jax.episodes import (
+from egp_jax.env.episodes import (
     EpisodeBatch,
     build_episodes,
     load_r2r_entries,
     load_split,
     split_path,
 )
+from egp_jax.env.tokenizer import EOS, PAD, UNK, Vocabulary
+from egp_jax.env.world import ScanGraph, World, load_world
 from egp_jax.errors import DataError
-from egp_jax.tokenizer import EOS, PAD, UNK, Vocabulary
-from egp_jax.world import ScanGraph, World, load_world
 
 
 def _line_graph(scan, n):

@@ -10,13 +10,18 @@ import jax
 import numpy as np
 import pytest
 
-from egp_jax import checkpoint, cli, config as config_lib, evaluate, parallel, scoring, synth, train
-from egp_jax.data import DataConfig, load_dataset
-from egp_jax.episodes import load_r2r_entries, split_path
-from egp_jax.world import load_world
-from experiments import configs
+from egp_jax import cli, xla_setup
+from egp_jax import config as config_lib
+from egp_jax import presets as configs
+from egp_jax.env import synth
+from egp_jax.env.dataset import DataConfig, load_dataset
+from egp_jax.env.episodes import load_r2r_entries, split_path
+from egp_jax.env.world import load_world
+from egp_jax.evaluation import evaluate, scoring
+from egp_jax.training import checkpoint, parallel, runs, train
+from egp_jax.training import state as state_lib
 
-train.enable_compilation_cache(
+xla_setup.enable_compilation_cache(
     os.environ.get("EGP_TEST_XLA_CACHE", os.path.join(tempfile.gettempdir(), "egp_jax_test_xla_cache"))
 )
 SPLITS = ("val_seen", "val_unseen")
@@ -99,10 +104,10 @@ def make_run(data_dir: pathlib.Path, run_dir: pathlib.Path) -> config_lib.Config
     cfg = configs.get("tiny")
     cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=str(data_dir)), eval_batch_size=8)
     dataset = train.prepare_dataset(cfg, progress=False)
-    cfg = train.effective_config(cfg, dataset)
+    cfg = state_lib.effective_config(cfg, dataset)
     run_dir.mkdir(parents=True)
-    (run_dir / train.CONFIG_FILE).write_text(config_lib.to_json(cfg))
-    state = train.fresh_train_state(cfg, dataset, parallel.make_mesh(1))
+    (run_dir / runs.CONFIG_FILE).write_text(config_lib.to_json(cfg))
+    state = state_lib.fresh_train_state(cfg, dataset, parallel.make_mesh(1))
     with checkpoint.RunCheckpoints(run_dir, cfg.max_checkpoints) as ckpts:
         ckpts.latest.save(0, state)
     return cfg
@@ -153,7 +158,7 @@ def test_cli_eval(run_dir, tmp_path, capsys):
 def test_streamed_model_evaluation_equals_the_batched_one(run_dir):
     """`evaluate_run` streams each batch through a quarter as many slots; the metrics and the
     submission are those of the batched rollout."""
-    run = train.load_run(run_dir, ["val_unseen"], checkpoint="latest")
+    run = runs.load_run(run_dir, ["val_unseen"], checkpoint="latest")
     params = run.train_state.params
 
     def result(num_slots):

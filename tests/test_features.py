@@ -1,4 +1,4 @@
-"""Tests for egp_jax.features: every source, alignment to the World, errors and memory."""
+"""Tests for egp_jax.env.features: every source, alignment to the World, errors and memory."""
 import base64
 import csv
 import pathlib
@@ -9,9 +9,9 @@ import types
 import numpy as np
 import pytest
 
-from egp_jax import features as F
+from egp_jax.env import features as F
+from egp_jax.env.world import ScanGraph, World, load_world
 from egp_jax.errors import DataError
-from egp_jax.world import ScanGraph, World, load_world
 
 SCANS_3 = ("GdvgFV5R1Z5", "YmJkqBEsHnH", "gZ6f7yhEvPG")
 

@@ -1,17 +1,17 @@
-"""Tests for egp_jax.gnn: a loop-by-loop numpy reference, sparse == dense, directions, invariants."""
+"""Tests for egp_jax.planning.gnn: a loop-by-loop numpy reference, sparse == dense, directions, invariants."""
 from __future__ import annotations
 
 import functools
 
+import invariants
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import invariants
-from egp_jax import gnn as gnn_lib
-from egp_jax.gnn import GNN, edges_from_graph, fully_connected_edges
-from egp_jax.graph import NUM_EDGE_TYPES, EdgeType
+from egp_jax.planning import gnn as gnn_lib
+from egp_jax.planning.gnn import GNN, edges_from_graph, fully_connected_edges
+from egp_jax.planning.graph import NUM_EDGE_TYPES, EdgeType
 
 CONTEXT_DIM = 6
 

@@ -1,17 +1,17 @@
-"""Tests for egp_jax.graph: a pure-Python reference model, networkx routes, overflow, invariants."""
+"""Tests for egp_jax.planning.graph: a pure-Python reference model, networkx routes, overflow, invariants."""
 from __future__ import annotations
 
 import functools
 
+import invariants
 import jax
 import jax.numpy as jnp
 import networkx as nx
 import numpy as np
 import pytest
 
-import invariants
-from egp_jax import graph as graph_lib
-from egp_jax.graph import EdgeType, NO_ROUTE
+from egp_jax.planning import graph as graph_lib
+from egp_jax.planning.graph import NO_ROUTE, EdgeType
 
 FWD, BWD, FRO = int(EdgeType.FORWARD), int(EdgeType.BACKWARD), int(EdgeType.FRONTIER)
 

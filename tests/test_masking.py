@@ -1,13 +1,13 @@
-"""Tests for egp_jax.masking against plain numpy, including all-masked slices and NaN padding."""
+"""Tests for egp_jax.planning.masking against plain numpy, including all-masked slices and NaN padding."""
 from __future__ import annotations
 
+import invariants
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import invariants
-from egp_jax.masking import LARGE_NEGATIVE, masked_log_softmax, masked_mean, masked_softmax
+from egp_jax.planning.masking import LARGE_NEGATIVE, masked_log_softmax, masked_mean, masked_softmax
 
 
 def numpy_softmax(x, mask, axis):

@@ -1,4 +1,4 @@
-"""Tests for egp_jax.metrics: hand-computed values, a plain DTW reference, masks and padding."""
+"""Tests for egp_jax.evaluation.metrics: hand-computed values, a plain DTW reference, masks and padding."""
 import math
 
 import chex
@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from egp_jax.metrics import (
+from egp_jax.env.world import ScanGraph, World
+from egp_jax.evaluation.metrics import (
     SUMMARY_KEYS,
     EpisodeMetrics,
     batch_metrics,
@@ -18,7 +19,6 @@ from egp_jax.metrics import (
     remove_repeats,
     summarize,
 )
-from egp_jax.world import ScanGraph, World
 
 E = math.exp
 
@@ -176,7 +176,7 @@ def _random_walk(rng, world, s, start, length):
 
 def test_batch_metrics_agree_with_the_float64_scorer():
     """The jitted batch metrics equal the offline scorer on random trajectories (1e-5)."""
-    from egp_jax.scoring import score_episode
+    from egp_jax.evaluation.scoring import score_episode
 
     rng = np.random.default_rng(1)
     world = _random_world(rng, [9, 14, 6])

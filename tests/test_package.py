@@ -10,7 +10,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 def test_importing_the_library_leaves_xla_flags_alone():
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
-    code = ("import os, egp_jax, egp_jax.rollout, egp_jax.train; "
+    code = ("import os, egp_jax, egp_jax.agent.rollout, egp_jax.training.train; "
             "print(repr(os.environ.get('XLA_FLAGS')))")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr

@@ -13,12 +13,15 @@ import numpy as np
 import optax
 import pytest
 
-from egp_jax import parallel, synth, train
-from experiments import configs
+from egp_jax import presets as configs
+from egp_jax import xla_setup
+from egp_jax.env import synth
+from egp_jax.training import parallel, train
+from egp_jax.training import state as state_lib
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 XLA_CACHE = os.environ.get("EGP_TEST_XLA_CACHE", os.path.join(tempfile.gettempdir(), "egp_jax_test_xla_cache"))
-train.enable_compilation_cache(XLA_CACHE)
+xla_setup.enable_compilation_cache(XLA_CACHE)
 
 
 def test_resolve_num_devices():
@@ -49,8 +52,8 @@ def tiny(data_dir):
 
 def one_step(cfg, dataset, mesh):
     """(initial state, state after one step, metrics) of the tiny model on the first batch."""
-    state = train.fresh_train_state(cfg, dataset, mesh)
-    step = train.make_train_step(train.make_agent(cfg), cfg.rollout, cfg.optim, mesh)
+    state = state_lib.fresh_train_state(cfg, dataset, mesh)
+    step = state_lib.make_train_step(state_lib.make_agent(cfg), cfg.rollout, cfg.optim, mesh)
     batch = dataset.splits["train"].batch(np.arange(cfg.batch_size))
     new, metrics = step(state, parallel.replicate(dataset.sim_params, mesh), parallel.shard_batch(batch, mesh))
     return state, new, metrics
@@ -61,14 +64,14 @@ def one_step(cfg, dataset, mesh):
 DRIVER = textwrap.dedent("""
     import sys
     import jax, numpy as np, optax
-    from egp_jax import parallel, train
+    from egp_jax.training import parallel, train
     from tests.test_parallel import one_step, tiny
 
-    train.enable_compilation_cache(sys.argv[3])
+    xla_setup.enable_compilation_cache(sys.argv[3])
     assert jax.device_count() == 8, jax.devices()
     cfg = tiny(sys.argv[1])
     dataset = train.prepare_dataset(cfg, progress=False)
-    cfg = train.effective_config(cfg, dataset)
+    cfg = state_lib.effective_config(cfg, dataset)
     mesh = parallel.make_mesh(0)
     state, new, metrics = one_step(cfg, dataset, mesh)
     leaves = jax.tree.leaves(new.params)
@@ -100,7 +103,7 @@ def steps(tmp_path_factory):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     cfg = tiny(data_dir)
     dataset = train.prepare_dataset(cfg, progress=False)
-    cfg = train.effective_config(cfg, dataset)
+    cfg = state_lib.effective_config(cfg, dataset)
     state, new, metrics = one_step(cfg, dataset, parallel.make_mesh(1))
     _, stderr = proc.communicate(timeout=500)
     assert proc.returncode == 0, stderr[-3000:]

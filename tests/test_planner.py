@@ -1,21 +1,21 @@
-"""Tests for egp_jax.planner: the dense pooling formulas, output contract, invariants, batching, NNX."""
+"""Tests for egp_jax.planning.planner: the dense pooling formulas, output contract, invariants, batching, NNX."""
 from __future__ import annotations
 
 import dataclasses
 import functools
 
 import flax.linen as nn
+import invariants
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
 
-import invariants
-from egp_jax.gnn import edges_from_graph
-from egp_jax.graph import NUM_EDGE_TYPES, PlannerGraph
-from egp_jax.masking import LARGE_NEGATIVE, masked_log_softmax
-from egp_jax.planner import EGPPlanner, PlannerConfig, PlannerOutput, PoolNorm, assignment, pool
+from egp_jax.planning.gnn import edges_from_graph
+from egp_jax.planning.graph import NUM_EDGE_TYPES, PlannerGraph
+from egp_jax.planning.masking import LARGE_NEGATIVE, masked_log_softmax
+from egp_jax.planning.planner import EGPPlanner, PlannerConfig, PlannerOutput, PoolNorm, assignment, pool
 
 CONTEXT_DIM = 6
 TINY = PlannerConfig(num_proxies=3, pool_dim=8, plan_dim=16, pool_steps=1, plan_steps=1, num_channels=2)

@@ -5,11 +5,11 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from egp_jax.episodes import build_episodes, load_r2r_entries
+from egp_jax.env.episodes import build_episodes, load_r2r_entries
+from egp_jax.env.tokenizer import EOS, PAD, UNK, Vocabulary
+from egp_jax.env.world import ScanGraph, World, load_world
 from egp_jax.errors import DataError
 from egp_jax.r4r import build_r4r, r4r_cli, r4r_counts
-from egp_jax.tokenizer import EOS, PAD, UNK, Vocabulary
-from egp_jax.world import ScanGraph, World, load_world
 
 
 def _line_world(n=10, scans=("s",)):

@@ -9,12 +9,13 @@ import textwrap
 
 import pytest
 
-from egp_jax import runs, train
+from egp_jax import xla_setup
+from egp_jax.training import runs, train
 from experiments import results
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 XLA_CACHE = os.environ.get("EGP_TEST_XLA_CACHE", os.path.join(tempfile.gettempdir(), "egp_jax_test_xla_cache"))
-train.enable_compilation_cache(XLA_CACHE)
+xla_setup.enable_compilation_cache(XLA_CACHE)
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
@@ -131,9 +132,9 @@ def test_a_table_killed_mid_row_resumes_to_the_same_result(finished, data_dir, t
     base, _ = finished
     driver = textwrap.dedent("""
         import os, pathlib, signal, sys
-        from egp_jax import checkpoint, train
+        from egp_jax.training import checkpoint, train
         from experiments import results
-        train.enable_compilation_cache(sys.argv[3])
+        xla_setup.enable_compilation_cache(sys.argv[3])
         write = checkpoint.write_integrity
         def write_or_die(step_dir, info):
             if step_dir.parent.name == checkpoint.LATEST_DIR and step_dir.name == "8":

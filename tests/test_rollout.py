@@ -3,14 +3,13 @@ import dataclasses
 
 import chex
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from egp_jax import rollout as rollout_lib
-from egp_jax.agent import Agent, AgentConfig, PolicyKind
-from egp_jax.planner import PlannerConfig
-from egp_jax.rollout import Mode, RolloutConfig
+from egp_jax.agent import rollout as rollout_lib
+from egp_jax.agent.networks import Agent, AgentConfig, PolicyKind
+from egp_jax.agent.rollout import Mode, RolloutConfig
+from egp_jax.planning.planner import PlannerConfig
 from tests.grid_world import grid_dataset
 
 TINY_AGENT = AgentConfig(

@@ -1,4 +1,4 @@
-"""Tests for egp_jax.scoring: agreement with the official evaluation, and its rejections.
+"""Tests for egp_jax.evaluation.scoring: agreement with the official evaluation, and its rejections.
 
 The reference below transcribes the official formulas in plain Python over networkx graphs
 built straight from the connectivity JSON, as Matterport3DSimulator `tasks/R2R/utils.py`
@@ -14,10 +14,12 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from egp_jax.episodes import build_episodes, load_r2r_entries
+from egp_jax.env.episodes import build_episodes, load_r2r_entries
+from egp_jax.env.tokenizer import EOS, PAD, UNK, Vocabulary
+from egp_jax.env.world import load_world
 from egp_jax.errors import DataError, SubmissionError
-from egp_jax.metrics import SUMMARY_KEYS, batch_metrics
-from egp_jax.scoring import (
+from egp_jax.evaluation.metrics import SUMMARY_KEYS, batch_metrics
+from egp_jax.evaluation.scoring import (
     read_submission,
     score_cli,
     score_submission,
@@ -25,8 +27,6 @@ from egp_jax.scoring import (
     validate_submission,
     write_submission,
 )
-from egp_jax.tokenizer import EOS, PAD, UNK, Vocabulary
-from egp_jax.world import load_world
 
 MARGIN = 3.0
 

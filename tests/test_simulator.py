@@ -6,9 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from egp_jax import simulator
-from egp_jax.episodes import EpisodeBatch
-from egp_jax.world import FeatureTable, ScanGraph, World
+from egp_jax.env import simulator
+from egp_jax.env.episodes import EpisodeBatch
+from egp_jax.env.world import FeatureTable, ScanGraph, World
 
 
 def _graph(name, positions, edges):

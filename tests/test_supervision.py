@@ -4,9 +4,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from egp_jax import metrics, supervision
-from egp_jax.supervision import Supervision, TargetInputs
-from egp_jax.world import ScanGraph, World
+from egp_jax.agent import supervision
+from egp_jax.agent.supervision import Supervision, TargetInputs
+from egp_jax.env.world import ScanGraph, World
+from egp_jax.evaluation import metrics
 
 # A corridor 0-1-2-3-4 (1 m apart) with a side room 5 off viewpoint 1 and 6 beyond it.
 #        5 - 6

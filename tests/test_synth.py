@@ -1,4 +1,4 @@
-"""Tests of the embedded benchmark generator (egp_jax.synth)."""
+"""Tests of the embedded benchmark generator (egp_jax.env.synth)."""
 import base64
 import csv
 import hashlib
@@ -11,12 +11,13 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from egp_jax import episodes, features as feature_io, synth
-from egp_jax.synth import dataset, houses, instructions, objects, paths
-from egp_jax.synth import features as synth_features
-from egp_jax.synth.houses import RoomType
-from egp_jax.tokenizer import Vocabulary, tokenize
-from egp_jax.world import load_world
+from egp_jax.env import episodes, synth
+from egp_jax.env import features as feature_io
+from egp_jax.env.synth import dataset, houses, instructions, objects, paths
+from egp_jax.env.synth import features as synth_features
+from egp_jax.env.synth.houses import RoomType
+from egp_jax.env.tokenizer import Vocabulary, tokenize
+from egp_jax.env.world import load_world
 
 SPLITS = ("train", "val_seen", "val_unseen", "test")
 

@@ -1,11 +1,11 @@
-"""Tests for egp_jax.tokenizer: the R2R baseline's tokenization, vocabulary files, encoding."""
+"""Tests for egp_jax.env.tokenizer: the R2R baseline's tokenization, vocabulary files, encoding."""
 import json
 
 import numpy as np
 import pytest
 
+from egp_jax.env.tokenizer import EOS, MAX_TOKENS, PAD, UNK, Vocabulary, tokenize
 from egp_jax.errors import DataError
-from egp_jax.tokenizer import EOS, MAX_TOKENS, PAD, UNK, Vocabulary, tokenize
 
 
 @pytest.mark.parametrize(

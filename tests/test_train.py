@@ -15,19 +15,23 @@ import numpy as np
 import optax
 import pytest
 
-from egp_jax import checkpoint, config as config_lib, parallel, scoring, train
+from egp_jax import config as config_lib
+from egp_jax import presets as configs
+from egp_jax import xla_setup
 from egp_jax.config import OptimConfig
-from egp_jax.data import load_vocab
+from egp_jax.env.dataset import load_vocab
+from egp_jax.env.episodes import load_r2r_entries, split_path
+from egp_jax.env.world import load_world
 from egp_jax.errors import DataError
-from egp_jax.episodes import load_r2r_entries, split_path
-from egp_jax.world import load_world
-from experiments import configs
+from egp_jax.evaluation import scoring
+from egp_jax.training import checkpoint, parallel, runs, train
+from egp_jax.training import state as state_lib
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 # The rollout's compile dominates these tests; a persistent cache lets the subprocesses (and
 # later runs) load the programs this process compiled.
 XLA_CACHE = os.environ.get("EGP_TEST_XLA_CACHE", os.path.join(tempfile.gettempdir(), "egp_jax_test_xla_cache"))
-train.enable_compilation_cache(XLA_CACHE)
+xla_setup.enable_compilation_cache(XLA_CACHE)
 STEPS = 8
 EVAL_EPISODES = 6  # the first two paths' instructions (three each), so the scorer can check them
 
@@ -61,13 +65,13 @@ def full_run(data_dir, tmp_path_factory):
 @pytest.mark.parametrize("seed, num_episodes, batch_size", [(0, 10, 5), (3, 10, 4), (1, 7, 7), (2, 5, 8)])
 def test_batch_order_is_a_permutation_per_epoch(seed, num_episodes, batch_size):
     steps = 3 * num_episodes  # a whole number of epochs
-    stream = np.concatenate([train.batch_indices(seed, s, num_episodes, batch_size) for s in range(steps)])
+    stream = np.concatenate([state_lib.batch_indices(seed, s, num_episodes, batch_size) for s in range(steps)])
     for epoch in stream.reshape(-1, num_episodes):
         assert sorted(epoch) == list(range(num_episodes))
     # A pure function of (seed, step): recomputed out of order, it is the same.
-    again = [train.batch_indices(seed, s, num_episodes, batch_size) for s in reversed(range(steps))][::-1]
+    again = [state_lib.batch_indices(seed, s, num_episodes, batch_size) for s in reversed(range(steps))][::-1]
     np.testing.assert_array_equal(np.concatenate(again), stream)
-    other = np.concatenate([train.batch_indices(seed + 1, s, num_episodes, batch_size) for s in range(steps)])
+    other = np.concatenate([state_lib.batch_indices(seed + 1, s, num_episodes, batch_size) for s in range(steps)])
     assert not np.array_equal(other, stream)
 
 
@@ -77,7 +81,7 @@ def test_optimizer_is_clipped_adam(clip):
     cfg = OptimConfig(learning_rate=3e-2, grad_clip_norm=clip)
     adam = optax.adam(cfg.learning_rate)
     reference = optax.chain(optax.clip_by_global_norm(clip), adam) if clip > 0 else adam
-    ours = train.make_optimizer(cfg)
+    ours = state_lib.make_optimizer(cfg)
     s_ref, s_ours, p_ref, p_ours = reference.init(params), ours.init(params), params, params
     for k in range(3):
         grads = jax.tree.map(lambda p: (k + 1.0) * jnp.sin(p + k), params)
@@ -111,10 +115,10 @@ def test_missing_synth_data_is_generated(tmp_path):
 def test_loss_falls_on_a_fixed_batch(data_dir):
     cfg = tiny_config(data_dir)
     dataset = train.prepare_dataset(cfg, progress=False)
-    cfg = train.effective_config(cfg, dataset)
+    cfg = state_lib.effective_config(cfg, dataset)
     mesh = parallel.make_mesh(1)  # as `train` does: the two share one compile
-    state = train.fresh_train_state(cfg, dataset, mesh)
-    step = train.make_train_step(train.make_agent(cfg), cfg.rollout, cfg.optim, mesh)
+    state = state_lib.fresh_train_state(cfg, dataset, mesh)
+    step = state_lib.make_train_step(state_lib.make_agent(cfg), cfg.rollout, cfg.optim, mesh)
     batch = parallel.shard_batch(dataset.splits["train"].batch(np.arange(cfg.batch_size)), mesh)
     losses = []
     for _ in range(14):
@@ -128,11 +132,11 @@ def test_loss_falls_on_a_fixed_batch(data_dir):
 
 def test_run_folder(full_run):
     run_dir, out = full_run
-    cfg = train.read_run_config(run_dir)
+    cfg = runs.read_run_config(run_dir)
     assert cfg.agent.vocab_size == len(load_vocab(cfg.data))
-    assert config_lib.to_json(config_lib.from_json((run_dir / train.CONFIG_FILE).read_text())) == config_lib.to_json(cfg)
+    assert config_lib.to_json(config_lib.from_json((run_dir / runs.CONFIG_FILE).read_text())) == config_lib.to_json(cfg)
     assert out["step"] == STEPS and int(out["train_state"].step) == STEPS
-    events = [json.loads(line) for line in (run_dir / train.METRICS_FILE).read_text().splitlines()]
+    events = [json.loads(line) for line in (run_dir / runs.METRICS_FILE).read_text().splitlines()]
     train_steps = [e["step"] for e in events if e["event"] == "train"]
     eval_events = [e for e in events if e["event"] == "eval"]
     assert train_steps == [2, 4, 6, 8]
@@ -150,13 +154,13 @@ def test_run_folder(full_run):
     problem, info = checkpoint.verify(run_dir / checkpoint.BEST_DIR / str(best_step))
     assert problem is None and info["score"] == pytest.approx(best_spl)
     assert out["best"]["step"] == best_step
-    png = (run_dir / train.CURVES_FILE).read_bytes()
+    png = (run_dir / runs.CURVES_FILE).read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
 
 
 def test_final_submission_scores_as_reported(full_run):
     run_dir, out = full_run
-    cfg = train.read_run_config(run_dir)
+    cfg = runs.read_run_config(run_dir)
     files = out["files"]["val_unseen"]
     submission = scoring.read_submission(files["submission"])
     entries = load_r2r_entries(split_path(cfg.data.data_dir, "val_unseen"))
@@ -180,7 +184,7 @@ def _leaves_equal(a, b):
 
 
 def _events(run_dir):
-    return [json.loads(line) for line in (run_dir / train.METRICS_FILE).read_text().splitlines()]
+    return [json.loads(line) for line in (run_dir / runs.METRICS_FILE).read_text().splitlines()]
 
 
 def _comparable(events):
@@ -209,8 +213,9 @@ def test_killed_run_resumes_past_a_partial_checkpoint(full_run, data_dir, tmp_pa
     cfg_path.write_text(config_lib.to_json(tiny_config(data_dir)))
     driver = textwrap.dedent("""
         import os, signal, sys
-        from egp_jax import checkpoint, config, train
-        train.enable_compilation_cache(sys.argv[3])
+        from egp_jax.training import checkpoint, train
+        from egp_jax import config
+        xla_setup.enable_compilation_cache(sys.argv[3])
         write = checkpoint.write_integrity
         def write_or_die(step_dir, info):
             if step_dir.parent.name == checkpoint.LATEST_DIR and step_dir.name == "6":

@@ -8,10 +8,12 @@ import jax
 import numpy as np
 import pytest
 
-from egp_jax import synth, train, viz
+from egp_jax import viz, xla_setup
+from egp_jax.env import synth
+from egp_jax.training import runs
 from tests.test_evaluate import make_run
 
-train.enable_compilation_cache(
+xla_setup.enable_compilation_cache(
     os.environ.get("EGP_TEST_XLA_CACHE", os.path.join(tempfile.gettempdir(), "egp_jax_test_xla_cache"))
 )
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -61,7 +63,7 @@ def run_dir(tmp_path_factory):
 def test_snapshots_match_the_rollout(run_dir):
     """At each decision the valid actions are the frontier plus the current node, and the last
     snapshot's nodes and visited set are the final graph's."""
-    run = train.load_run(run_dir, ["val_unseen"], checkpoint="latest", devices=1)
+    run = runs.load_run(run_dir, ["val_unseen"], checkpoint="latest", devices=1)
     batch = run.dataset.splits["val_unseen"].batch(np.arange(EPISODES))
     carry, rec = jax.device_get(viz.rollout_graphs(run.agent, run.config.rollout, run.train_state.params,
                                                    run.dataset.sim_params, batch, jax.random.key(0)))

@@ -2,14 +2,14 @@
 
 The original PyTorch agent keeps each episode's graph in Python on the host and calls the network
 once per step on the padded batch. This module does the same with the same model (the Flax
-`Agent` and its parameters) and the same math as `egp_jax.rollout.rollout`, so its outputs can be
+`Agent` and its parameters) and the same math as `egp_jax.agent.rollout.rollout`, so its outputs can be
 compared entry by entry:
 
 * graph bookkeeping on the host, one Python object per episode: NumPy arrays at the rollout's
-  capacity (N node slots, E edge slots, filled in the same slot order as `egp_jax.graph`), a
+  capacity (N node slots, E edge slots, filled in the same slot order as `egp_jax.planning.graph`), a
   viewpoint -> slot dict, an adjacency dict of known edges for the routes;
 * routes by Dijkstra from the current node over the known graph (frontier nodes are endpoints
-  only, as in `egp_jax.graph`), instead of the jitted rollout's incrementally updated all-pairs
+  only, as in `egp_jax.planning.graph`), instead of the jitted rollout's incrementally updated all-pairs
   tables;
 * the simulator's observations as vectorised NumPy gathers over the batch (the panorama mean
   of every viewpoint precomputed once);
@@ -36,19 +36,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from egp_jax import graph as graph_lib
-from egp_jax.agent import Agent, DecoderState, PolicyKind
-from egp_jax.episodes import EpisodeBatch
-from egp_jax.graph import EdgeType, PlannerGraph
-from egp_jax.masking import LARGE_NEGATIVE
-from egp_jax.rollout import RolloutConfig, RolloutOutput
-from egp_jax.simulator import ANGLE_FEATURE_SIZE
-from egp_jax.supervision import SUCCESS_DISTANCE, Supervision
-from egp_jax.trajectory import Trajectory
-from egp_jax.world import SimParams
+from egp_jax.agent.networks import Agent, DecoderState, PolicyKind
+from egp_jax.agent.rollout import RolloutConfig, RolloutOutput
+from egp_jax.agent.supervision import SUCCESS_DISTANCE, Supervision
+from egp_jax.env.episodes import EpisodeBatch
+from egp_jax.env.simulator import ANGLE_FEATURE_SIZE
+from egp_jax.env.trajectory import Trajectory
+from egp_jax.env.world import SimParams
+from egp_jax.planning import graph as graph_lib
+from egp_jax.planning.graph import EdgeType, PlannerGraph
+from egp_jax.planning.masking import LARGE_NEGATIVE
 
 Params = Any
-_BIG = np.float32(1.0e9)  # DTW "infinity", as egp_jax.supervision
+_BIG = np.float32(1.0e9)  # DTW "infinity", as egp_jax.agent.supervision
 _VIEW_STEP = np.float32(math.radians(30.0))
 _TWO_PI = np.float32(2.0 * np.pi)
 _ANGLE_TILE = ANGLE_FEATURE_SIZE // 4
@@ -85,7 +85,7 @@ class HostWorld:
 
 
 def angle_features(heading: np.ndarray, elevation: np.ndarray) -> np.ndarray:
-    """[..., 128] sin/cos of heading and elevation, each tiled 32 times (egp_jax.simulator)."""
+    """[..., 128] sin/cos of heading and elevation, each tiled 32 times (egp_jax.env.simulator)."""
     parts = [np.sin(heading), np.cos(heading), np.sin(elevation), np.cos(elevation)]
     return np.concatenate([np.repeat(p[..., None], _ANGLE_TILE, axis=-1) for p in parts], axis=-1).astype(np.float32)
 
@@ -120,7 +120,7 @@ class Observations:
 
 def observe(world: HostWorld, scan: np.ndarray, viewpoint: np.ndarray, heading: np.ndarray,
             elevation: np.ndarray) -> Observations:
-    """`egp_jax.simulator.observe` for a batch of agents ([B] arrays), vectorised."""
+    """`egp_jax.env.simulator.observe` for a batch of agents ([B] arrays), vectorised."""
     cand = world.neighbors[scan, viewpoint]
     mask = world.neighbor_mask[scan, viewpoint]
     cand_heading, cand_elevation, distance = _heading_to(world, scan[:, None], viewpoint[:, None], cand)
@@ -135,7 +135,7 @@ def observe(world: HostWorld, scan: np.ndarray, viewpoint: np.ndarray, heading: 
 
 
 def _dtw_extend(rows: np.ndarray, point_to_reference: np.ndarray, path_mask: np.ndarray) -> np.ndarray:
-    """`egp_jax.supervision.dtw_extend` for [A, P + 1] rows and [A, P] distances (float32)."""
+    """`egp_jax.agent.supervision.dtw_extend` for [A, P + 1] rows and [A, P] distances (float32)."""
     c = np.where(path_mask, point_to_reference, np.float32(0.0))
     a = c + np.minimum(rows[:, 1:], rows[:, :-1])
     cum = np.cumsum(c, axis=1, dtype=np.float32)
@@ -147,7 +147,7 @@ def _dtw_extend(rows: np.ndarray, point_to_reference: np.ndarray, path_mask: np.
 class _EpisodeGraph:
     """One episode's evolving graph on the host, writing into the batch's padded arrays at row b.
 
-    Slots, edge order and edge types follow `egp_jax.graph` exactly (first free slot first,
+    Slots, edge order and edge types follow `egp_jax.planning.graph` exactly (first free slot first,
     candidates in rank order, BACKWARD twins after their edges), so the planner sees the same
     inputs as in the jitted rollout.
     """
@@ -545,7 +545,7 @@ class HostLoopRollout:
         return h, c
 
     def _target(self, ep, b, g, action_mask, distance, parent, depth, dtw_row) -> int:
-        """The supervision slot (egp_jax.supervision) from the host routes."""
+        """The supervision slot (egp_jax.agent.supervision) from the host routes."""
         if not ep.has_reference[b]:
             return g.current
         rule = self.config.supervision

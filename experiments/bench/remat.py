@@ -26,7 +26,7 @@ from collections.abc import Sequence
 
 import jax
 
-from egp_jax import train as train_lib
+from egp_jax.training import state as state_lib
 from egp_jax.xla_setup import single_threaded_eigen
 from experiments.bench import run as bench_run
 
@@ -37,8 +37,8 @@ def measure(variant: str, batch_size: int, reps: int, data_dir: pathlib.Path) ->
     """One variant's train step at `batch_size`: compile, memory, step times (this process)."""
     bench = bench_run.setup(bench_run.full_settings(), data_dir)
     rollout = dataclasses.replace(bench.cfg.rollout, remat_decisions=variant == "remat")
-    optimizer = train_lib.make_optimizer(bench.cfg.optim)
-    step_fn = train_lib.make_train_step(bench.agent, rollout, bench.cfg.optim)
+    optimizer = state_lib.make_optimizer(bench.cfg.optim)
+    step_fn = state_lib.make_train_step(bench.agent, rollout, bench.cfg.optim)
     state = bench.train_state(optimizer)
     sim_params, batch = bench.dataset.sim_params, bench.batch(batch_size)
     compiled, compile_time = bench_run.compile_timed(step_fn, state, sim_params, batch)

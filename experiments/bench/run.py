@@ -12,7 +12,7 @@ beside this file for what each number means):
 * `rollout`: episodes/s of the jitted evaluation rollout against the host loop
   (`experiments.bench.host_loop`) at several batch sizes, their ratio, agreement of their outputs,
   compile times, FLOP/s;
-* `train`: the jitted train step (`egp_jax.train`) at batch 64 and a full training iteration at
+* `train`: the jitted train step (`egp_jax.training.train`) at batch 64 and a full training iteration at
   batch 28 (batch assembly + step), compile time, FLOP/s;
 * `breakdown`: the pieces of one decision (and of the train step) timed alone under jit + vmap;
 * `scaling`: planner forward + backward time and compiled memory against graph capacity N,
@@ -46,19 +46,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from egp_jax import graph as graph_lib
-from egp_jax import rollout as rollout_lib
-from egp_jax import simulator, supervision
-from egp_jax import train as train_lib
-from egp_jax.agent import Agent
+from egp_jax import presets as configs
+from egp_jax.agent import rollout as rollout_lib
+from egp_jax.agent import step as step_lib
+from egp_jax.agent.networks import Agent
+from egp_jax.agent.rollout import Mode
 from egp_jax.config import Config
-from egp_jax.data import Dataset, load_dataset
-from egp_jax.graph import NUM_EDGE_TYPES, PlannerGraph
-from egp_jax.masking import masked_log_softmax
-from egp_jax.planner import EGPPlanner
-from egp_jax.rollout import Mode
+from egp_jax.env import simulator
+from egp_jax.env.dataset import Dataset, load_dataset
+from egp_jax.planning.masking import masked_log_softmax
+from egp_jax.planning.planner import EGPPlanner
+from egp_jax.training import state as state_lib
 from egp_jax.xla_setup import single_threaded_eigen
-from experiments import configs
+from experiments.bench import graphs, trace
 from experiments.bench.host_loop import HostLoopRollout
 
 # XLA's CPU runtime occasionally wedges here (jax 0.10.2): every thread idle, the computation
@@ -132,7 +132,7 @@ def quick_settings() -> BenchSettings:
         train_batch=2,
         iteration_batch=2, breakdown_batch=2, breakdown_decisions=2, scaling_sizes=(16,), scaling_batch=2, matmul_size=128,
         min_reps=1, max_reps=1, budget_s=0.0, measure_forward=False,
-        breakdown_pieces=("observe", "decoder step", "planner"),
+        breakdown_pieces=("observe and embed", "score the actions (planner)"),
     )
 
 
@@ -404,9 +404,9 @@ class Bench:
         rng = np.random.default_rng(seed)
         return self.episodes.batch(np.sort(rng.choice(len(self.episodes), size=size, replace=False)))
 
-    def train_state(self, optimizer) -> train_lib.TrainState:
+    def train_state(self, optimizer) -> state_lib.TrainState:
         """A fresh train state at the bench's parameters (the same key every time)."""
-        return train_lib.TrainState(step=jnp.zeros((), jnp.int32), params=self.params,
+        return state_lib.TrainState(step=jnp.zeros((), jnp.int32), params=self.params,
                                     opt_state=optimizer.init(self.params), key=jax.random.key(2))
 
 
@@ -540,11 +540,11 @@ def measure_rollout(bench: Bench) -> dict[str, Any]:
 
 
 def measure_train(bench: Bench) -> dict[str, Any]:
-    """The jitted train step (`egp_jax.train`) at `train_batch`, its forward half alone, and full
+    """The jitted train step (`egp_jax.training.train`) at `train_batch`, its forward half alone, and full
     training iterations at `iteration_batch`."""
     cfg, agent, sp, s = bench.cfg, bench.agent, bench.dataset.sim_params, bench.settings
-    optimizer = train_lib.make_optimizer(cfg.optim)
-    step_fn = train_lib.make_train_step(agent, cfg.rollout, cfg.optim)
+    optimizer = state_lib.make_optimizer(cfg.optim)
+    step_fn = state_lib.make_train_step(agent, cfg.rollout, cfg.optim)
 
     def chained(compiled, next_batch):  # one step after another, as the training loop runs them
         holder = {"state": bench.train_state(optimizer), "step": 0}
@@ -568,7 +568,7 @@ def measure_train(bench: Bench) -> dict[str, Any]:
     batch = bench.batch(s.train_batch)
     compiled, compile_time = compile_timed(step_fn, bench.train_state(optimizer), sp, batch)
     t = repeat({"step": chained(compiled, lambda _: batch)}, s)["step"]
-    # The first step's rollout key, as `train.train_step` splits it.
+    # The first step's rollout key, as `egp_jax.training.state.train_step` splits it.
     trips = update_rounds(bench.params, batch, jax.random.split(bench.train_state(optimizer).key)[1])
     flops = count_flops(step_fn, bench.train_state(optimizer), sp, batch, while_trips=trips)
     out["step"] = {"batch": s.train_batch, **t, "compile": compile_time, "memory": memory_bytes(compiled),
@@ -593,7 +593,7 @@ def measure_train(bench: Bench) -> dict[str, Any]:
     episodes = bench.episodes
 
     def iteration_batch(step):
-        return episodes.batch(train_lib.batch_indices(cfg.seed, step, len(episodes), s.iteration_batch))
+        return episodes.batch(state_lib.batch_indices(cfg.seed, step, len(episodes), s.iteration_batch))
 
     if s.iteration_batch == s.train_batch:
         it_compiled, it_compile = compiled, compile_time  # the same program
@@ -631,19 +631,21 @@ def _mid_episode(bench: Bench, batch):
 
 
 def measure_breakdown(bench: Bench) -> dict[str, Any]:
-    """Times each piece of `rollout.decision_step` (and the gradients of the network pieces)
-    alone, jitted and vmapped over `breakdown_batch` mid-episode states, with its compile time.
+    """Times each phase of the decision (`egp_jax.agent.step`: observe and embed, grow the graph,
+    score the actions, known routes, supervision target, walk) and the whole `decision_step`
+    alone, jitted and vmapped over `breakdown_batch` mid-episode states, with its compile time;
+    plus the gradients of the decoder step and of the planner.
 
-    The pieces run at the rollout's capacity (N node slots), so their cost does not depend on
+    The phases run at the rollout's capacity (N node slots), so their cost does not depend on
     how many slots the mid-episode graphs fill.
     """
     s, cfg, agent, sp, params = bench.settings, bench.cfg.rollout, bench.agent, bench.dataset.sim_params, bench.params
     batch = bench.batch(s.breakdown_batch, seed=1)
     carry = jax.block_until_ready(_mid_episode(bench, batch))
-    step = jnp.int32(s.breakdown_decisions)
+    decision = jnp.int32(s.breakdown_decisions)
 
-    def context(p, e, text):
-        return rollout_lib._Context(agent, p, cfg, sp, e, text, Mode.ARGMAX)
+    def context(p, e, text, config=cfg):
+        return step_lib.Context(agent, p, config, sp, e, text, Mode.ARGMAX)
 
     def batched(fn):  # vmapped over the episodes; parameters (first argument) shared
         return lambda p, *args: jax.vmap(lambda *a: fn(p, *a))(*args)
@@ -651,45 +653,35 @@ def measure_breakdown(bench: Bench) -> dict[str, Any]:
     def encode(p, e):
         return agent.apply({"params": p}, e.tokens, e.token_mask, method=Agent.encode)
 
-    def observe(_, sim_state):
-        return simulator.observe(sp, sim_state)
+    def observe(p, c, text, e):
+        return step_lib.observe_and_embed(context(p, e, text), c)
+
+    def grow(p, c, text, e, seen):
+        return step_lib.grow_graph(context(p, e, text), c.graph, c.sim_state, seen, decision)
+
+    def score(p, g, text, e, seen):
+        return step_lib.score_actions(context(p, e, text), g, seen)
+
+    def routes(p, g, text, e):
+        return step_lib.known_routes(context(p, e, text), g)
+
+    def target(p, c, g, text, e, action_mask, hops, hop_mask):
+        return step_lib.supervision_target(context(p, e, text), c, g, action_mask, hops, hop_mask)
+
+    def walk(p, c, text, e, hops, hop_mask):
+        return step_lib.walk_route(context(p, e, text), c, hops, hop_mask)
+
+    def walk_moves_only(p, c, text, e, hops, hop_mask):
+        return step_lib.walk_route(context(p, e, text, dataclasses.replace(cfg, update_along_route=False)), c, hops, hop_mask)
+
+    def whole(p, c, text, e):
+        return step_lib.decision_step(context(p, e, text), c, decision)
 
     def decode(p, decoder, text, e, obs):
-        return rollout_lib._decode(context(p, e, text), decoder, obs)
-
-    def decode_embed(p, decoder, text, e, obs):
-        _, out = decode(p, decoder, text, e, obs)
-        return rollout_lib._node_embeddings(context(p, e, text), obs, out)
-
-    def graph_update(_, g, sim_state, obs, out, loc, cand):
-        here, _ = graph_lib.find_slot(g, sim_state.viewpoint)
-        g = graph_lib.visit(g, here, loc)
-        return graph_lib.expand(g, obs.candidates, obs.candidate_mask, cand, obs.candidate_angles,
-                                obs.candidate_distance, out.local_logits, cfg.top_k, step)
+        return step_lib.decode(context(p, e, text), decoder, obs)
 
     def plan(p, g, r):
         return agent.apply({"params": p}, g, r, method=Agent.plan).logits
-
-    def routes(_, g):
-        return jax.vmap(lambda t: graph_lib.route(g, g.current, t, cfg.route_hops))(jnp.arange(g.max_nodes))
-
-    def target(_, g, sim_state, e, dtw_row, hops, hop_mask):
-        inputs = supervision.TargetInputs(
-            action_mask=g.valid_action_mask, current=g.current, node_viewpoint=g.viewpoint,
-            route_distance=g.route_distance[g.current], route_viewpoints=g.viewpoint[hops], route_mask=hop_mask,
-            distances=sp.distances[sim_state.scan], path=e.path, path_mask=e.path_mask, goal=e.goal, dtw_row=dtw_row)
-        return supervision.target(cfg.supervision, inputs)
-
-    def walk(p, c, text, e, hops, hop_mask):
-        return rollout_lib.walk_route(context(p, e, text), c, hops, hop_mask)
-
-    def walk_moves_only(p, c, text, e, hops, hop_mask):
-        moves_only = dataclasses.replace(cfg, update_along_route=False)
-        ctx = rollout_lib._Context(agent, p, moves_only, sp, e, text, Mode.ARGMAX)
-        return rollout_lib.walk_route(ctx, c, hops, hop_mask)
-
-    def decision(p, c, text, e):
-        return rollout_lib.decision_step(context(p, e, text), c, step)
 
     def grad_decode(p, decoder, text, e, obs):
         h = lambda q: jnp.sum(batched(decode)(q, decoder, text, e, obs)[0].h)  # noqa: E731
@@ -699,15 +691,13 @@ def measure_breakdown(bench: Bench) -> dict[str, Any]:
         first = jax.nn.one_hot(0, g.max_nodes)[None, :]
         return jax.grad(lambda q: jnp.sum(batched(plan)(q, g, r) * first))(p)
 
-    # The inputs of each piece, produced by the pieces before it.
+    # The inputs of each phase, produced by the phases before it.
     text, _, _ = jax.jit(batched(encode))(params, batch)
-    obs = jax.jit(batched(observe))(params, carry.sim_state)
-    _, dec_out = jax.jit(batched(decode))(params, carry.decoder, text, batch, obs)
-    loc, cand = jax.jit(batched(decode_embed))(params, carry.decoder, text, batch, obs)
-    graph = jax.jit(batched(graph_update))(params, carry.graph, carry.sim_state, obs, dec_out, loc, cand)
-    plan_context = jnp.concatenate([dec_out.h, dec_out.text_context], axis=-1)
-    logits = jax.jit(batched(plan))(params, graph, plan_context)
-    all_hops, all_masks = jax.jit(batched(routes))(params, graph)
+    seen = jax.jit(batched(observe))(params, carry, text, batch)
+    graph = jax.jit(batched(grow))(params, carry, text, batch, seen)
+    logits, action_mask = jax.jit(batched(score))(params, graph, text, batch, seen)
+    all_hops, all_masks = jax.jit(batched(routes))(params, graph, text, batch)
+    plan_context = jnp.concatenate([seen.out.h, seen.out.text_context], axis=-1)
     action = jnp.argmax(logits, axis=-1).astype(jnp.int32)
     take = lambda x: jnp.take_along_axis(x, action[:, None, None], axis=1)[:, 0]  # noqa: E731
     hops, hop_mask = take(all_hops), take(all_masks) & (action != graph.current)[:, None]
@@ -715,19 +705,16 @@ def measure_breakdown(bench: Bench) -> dict[str, Any]:
 
     pieces = {
         "encode (once per episode)": (batched(encode), (params, batch)),
-        "observe": (batched(observe), (params, carry.sim_state)),
-        "decoder step": (batched(decode), (params, carry.decoder, text, batch, obs)),
-        "decoder step + node embeddings": (batched(decode_embed), (params, carry.decoder, text, batch, obs)),
-        "graph visit + expand": (batched(graph_update),
-                                 (params, carry.graph, carry.sim_state, obs, dec_out, loc, cand)),
-        "planner": (batched(plan), (params, graph, plan_context)),
-        "routes to every slot": (batched(routes), (params, graph)),
-        "supervision target (given routes)": (batched(target), (params, graph, carry.sim_state, batch, carry.dtw_row,
+        "observe and embed": (batched(observe), (params, carry, text, batch)),
+        "grow the graph": (batched(grow), (params, carry, text, batch, seen)),
+        "score the actions (planner)": (batched(score), (params, graph, text, batch, seen)),
+        "known routes to every slot": (batched(routes), (params, graph, text, batch)),
+        "supervision target (given routes)": (batched(target), (params, carry, graph, text, batch, action_mask,
                                                                all_hops, all_masks)),
-        "walk_route, moves only": (batched(walk_moves_only), (params, moved, text, batch, hops, hop_mask)),
-        "walk_route, moves + decoder updates": (batched(walk), (params, moved, text, batch, hops, hop_mask)),
-        "decision_step (all of the above)": (batched(decision), (params, carry, text, batch)),
-        "gradient of the decoder step": (grad_decode, (params, carry.decoder, text, batch, obs)),
+        "walk, moves only": (batched(walk_moves_only), (params, moved, text, batch, hops, hop_mask)),
+        "walk, moves + decoder updates": (batched(walk), (params, moved, text, batch, hops, hop_mask)),
+        "decision_step (all of the above)": (batched(whole), (params, carry, text, batch)),
+        "gradient of the decoder step": (grad_decode, (params, carry.decoder, text, batch, seen.obs)),
         "gradient of the planner": (grad_plan, (params, graph, plan_context)),
     }
     out = {"batch": s.breakdown_batch, "capacity": cfg.capacity(bench.dataset.sim_params.max_degree), "num_route_updates": cfg.num_route_updates,
@@ -748,50 +735,17 @@ def measure_breakdown(bench: Bench) -> dict[str, Any]:
 # Scaling with graph capacity
 
 
-def random_graph_arrays(num_graphs: int, n: int, e: int, node_dim: int, edge_dim: int, seed: int = 0) -> dict:
-    """Random graphs filled to capacity ([B, ...] NumPy): half the nodes visited, every edge real."""
-    rng = np.random.default_rng(seed)
-    src = rng.integers(0, n, size=(num_graphs, e))
-    dst = (src + rng.integers(1, n, size=(num_graphs, e))) % n  # no self loops
-    visited = np.zeros((num_graphs, n), bool)
-    visited[:, : n // 2] = True
-    return {
-        "node_mask": np.ones((num_graphs, n), bool), "visited": visited,
-        "node_embedding": rng.normal(size=(num_graphs, n, node_dim)).astype(np.float32),
-        "edge_src": src.astype(np.int32), "edge_dst": dst.astype(np.int32),
-        "edge_type": rng.integers(0, NUM_EDGE_TYPES, size=(num_graphs, e)).astype(np.int32),
-        "edge_feature": rng.normal(size=(num_graphs, e, edge_dim)).astype(np.float32),
-        "edge_mask": np.ones((num_graphs, e), bool), "current": np.zeros((num_graphs,), np.int32),
-    }
-
-
-def _planner_graph(a: dict) -> PlannerGraph:
-    """One graph from the arrays (the planner ignores the route tables: built here, compiled away)."""
-    a = {k: jnp.asarray(v) for k, v in a.items()}
-    n, e = a["node_mask"].shape[-1], a["edge_src"].shape[-1]
-    return PlannerGraph(
-        viewpoint=jnp.zeros((n,), jnp.int32), node_mask=a["node_mask"], visited=a["visited"],
-        node_embedding=a["node_embedding"], step_added=jnp.zeros((n,), jnp.int32), edge_src=a["edge_src"],
-        edge_dst=a["edge_dst"], edge_type=a["edge_type"], edge_feature=a["edge_feature"],
-        edge_length=jnp.zeros((e,), jnp.float32), edge_mask=a["edge_mask"],
-        route_distance=jnp.zeros((n, n), jnp.float32), route_next=jnp.zeros((n, n), jnp.int32),
-        current=a["current"], overflow=jnp.zeros((), bool), num_dropped=jnp.zeros((), jnp.int32),
-    )
-
-
 def planner_parts(compiled, args) -> dict[str, float]:
     """One profiled call of a compiled planner step: the op time (both threads, ms) of GNN_L, of
-    GNN_P and of the rest (pooling, unpooling, policy), from `experiments.bench.profile`."""
+    GNN_P and of the rest (pooling, unpooling, policy), from `experiments.bench.trace`."""
     import tempfile
 
-    from experiments.bench import profile as profile_lib  # it imports this module
-
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
-        _, by_op = profile_lib.trace_op_times(compiled, args, reps=1, out=pathlib.Path(tmp))
+        _, by_op = trace.trace_op_times(compiled, args, reps=1, out=pathlib.Path(tmp))
     parts = {"GNN_L": 0.0, "GNN_P": 0.0, "rest": 0.0}
     names = {"GNN_L (pooling GNN)": "GNN_L", "GNN_P (planning GNN)": "GNN_P"}
     for op_name, us in by_op.items():
-        parts[names.get(profile_lib._part(profile_lib._label(op_name)), "rest")] += us / 1e3
+        parts[names.get(trace.part(trace.label(op_name)), "rest")] += us / 1e3
     return parts
 
 
@@ -806,13 +760,13 @@ def measure_scaling(bench: Bench) -> dict[str, Any]:
         planner = EGPPlanner(dataclasses.replace(agent_cfg.planner, full_graph=mode == "full_graph"))
         for n in s.scaling_sizes:
             e = 2 * n
-            arrays = random_graph_arrays(s.scaling_batch, n, e, agent_cfg.node_dim, agent_cfg.edge_dim)
+            arrays = graphs.random_graph_arrays(s.scaling_batch, n, e, agent_cfg.node_dim, agent_cfg.edge_dim)
             context = np.random.default_rng(1).normal(size=(s.scaling_batch, context_dim)).astype(np.float32)
-            params = jax.jit(planner.init)(jax.random.key(0), _planner_graph(jax.tree.map(lambda x: x[0], arrays)),
+            params = jax.jit(planner.init)(jax.random.key(0), graphs.planner_graph(jax.tree.map(lambda x: x[0], arrays)),
                                            context[0])["params"]
 
             def loss(p, arrays, context):
-                one = lambda a, r: planner.apply({"params": p}, _planner_graph(a), r).logits  # noqa: E731
+                one = lambda a, r: planner.apply({"params": p}, graphs.planner_graph(a), r).logits  # noqa: E731
                 logits = jax.vmap(one)(arrays, context)
                 mask = arrays["node_mask"] & ~arrays["visited"]
                 logp = masked_log_softmax(logits, mask)

@@ -1,0 +1,3 @@
+"""The agent: its networks (`networks`: encoder, co-grounding decoder, node embedders, planner),
+imitation targets (`supervision`) and the rollout that drives the simulator and the graph.
+"""

@@ -1,0 +1,494 @@
+"""One decision of one episode, in named phases: the step every rollout driver runs.
+
+The phases of a decision (`decide`; paper section 3 and docs/design.md), each a public
+function of one unbatched episode that a test or a benchmark can call by itself:
+
+1. `observe_and_embed`: observe the current viewpoint; one decoder step gives h_t, the attended
+   instruction and the local logits; the node embedders map the location and the candidates;
+2. `grow_graph`: the current node is visited (its embedding becomes the location embedding) and
+   the graph is expanded with the top-K candidates by local confidence (`egp_jax.planning.graph`);
+3. `score_actions`: the planner over the graph for `PolicyKind.EGP` (frontier nodes, and the
+   current node meaning STOP), or the local logits for `PolicyKind.LOCAL` (the current
+   viewpoint's candidates, and STOP);
+4. `known_routes` and `supervision_target`: the route to every slot over the known graph, and
+   the imitation target (`egp_jax.agent.supervision`);
+5. `choose_action` and `walk`: sample (training, student forcing) or take the argmax
+   (evaluation); STOP ends the episode, a graph jump walks the shortest known route to the
+   chosen node, every hop a simulator step and a trajectory entry. The decoder updates of the
+   jump's intermediate hops are returned as pending (`Hop`) and applied by `update_along_route`
+   (`decision_step`) or, in training, by the driver at batch level.
+
+A finished episode is a no-op. Nothing inside touches Python objects; viewpoint names are
+mapped back only when trajectories are written out (`egp_jax.env.trajectory.to_submission`).
+The drivers (`egp_jax.agent.rollout`) scan, loop or stream this step over a batch.
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from egp_jax.agent import supervision
+from egp_jax.agent.networks import Agent, DecoderOutput, DecoderState, PolicyKind
+from egp_jax.agent.supervision import DtwRow, Supervision, TargetInputs
+from egp_jax.env import simulator
+from egp_jax.env import trajectory as trajectory_lib
+from egp_jax.env.episodes import EpisodeBatch
+from egp_jax.env.simulator import Observation, SimState
+from egp_jax.env.trajectory import Trajectory
+from egp_jax.env.world import SimParams
+from egp_jax.planning import graph as graph_lib
+from egp_jax.planning.graph import PlannerGraph
+from egp_jax.planning.masking import LARGE_NEGATIVE
+
+Params = Any
+
+
+class Mode(enum.Enum):
+    SAMPLE = "sample"  # student forcing: sample from the policy
+    ARGMAX = "argmax"  # evaluation: the most likely action
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+    """Static sizes and switches of a rollout.
+
+    `max_nodes`/`max_edges` default to `graph.default_capacity(max_decisions, D, top_k)` for
+    the world's largest degree D (`capacity`), which no episode can overflow; `max_route_hops`
+    bounds a graph jump's hops (a route runs through visited nodes only, so `max_decisions + 1` hops always suffice: intermediates are distinct
+    visited nodes). Along a jump the decoder is updated on every intermediate hop
+    (`update_along_route`, as the paper) or, with `max_route_updates = u`, on the last u of them:
+    a speed knob, since under vmap each possible update is computed for every episode.
+
+    `early_exit` skips work no episode of the batch needs, with the same outputs. Greedy
+    (`Mode.ARGMAX`) rollouts run the decisions and each jump's decoder updates as
+    `lax.while_loop`s that stop once no episode needs another one. Sampled (training) rollouts
+    must scan their decisions (reverse mode needs a fixed trip count) but run each decision's
+    route updates in batch-level rounds, only as many as the batch needs, with a hand-written
+    VJP (`_batch_route_updates`). Off, every slot is scanned.
+
+    `capacity_chunks` > 1 scans a sampled rollout's decisions in that many groups, each with the
+    graph in only as many slots as it can fill by then (`decision_chunks`): the early decisions'
+    planner, routes and supervision run on a fraction of the slots. The outputs are padded back
+    to `capacity` and equal the single-group rollout's (tested); each group compiles its own
+    decision body.
+
+    `remat_decisions` rematerialises each sampled decision in the backward pass
+    (`jax.checkpoint`): reverse mode then keeps a decision's inputs only, not its intermediates,
+    and recomputes it, trading step time for memory where memory bounds the batch (a GPU);
+    experiments/bench/README.md has the measured trade.
+    """
+
+    max_decisions: int = 10
+    top_k: int = 16
+    max_nodes: int | None = None
+    max_edges: int | None = None
+    max_route_hops: int | None = None
+    update_along_route: bool = True
+    max_route_updates: int | None = None
+    supervision: Supervision = Supervision.GRAPH_NDTW
+    early_exit: bool = True
+    remat_decisions: bool = False
+    capacity_chunks: int = 1
+
+    def decision_chunks(self, max_degree: int) -> list[tuple[int, int, int, int]]:
+        """The sampled rollout's decisions in `capacity_chunks` groups, each scanned with the
+        graph in as many slots as it can fill by the group's last decision
+        (`graph.capacity_at`): `[(first, end, max_nodes, max_edges)]`, earlier groups longer.
+        One group is the whole rollout at `capacity`."""
+        full = self.capacity(max_degree)
+        count = max(1, min(self.capacity_chunks, self.max_decisions))
+        if count == 1:
+            return [(0, self.max_decisions, *full)]
+        sizes = [self.max_decisions // count + (i < self.max_decisions % count) for i in range(count)]
+        out, first = [], 0
+        for size in sizes:
+            end = first + size
+            nodes, edges = graph_lib.capacity_at(end - 1, max_degree, self.top_k)
+            out.append((first, end, min(nodes, full[0]), min(edges, full[1])))
+            first = end
+        return out
+
+    def capacity(self, max_degree: int) -> tuple[int, int]:
+        """(max_nodes, max_edges) of the agent's graph in a world of largest degree
+        `max_degree` (`SimParams.max_degree`: 13 on R2R, giving 134 and 266 at 10 decisions)."""
+        nodes, edges = graph_lib.default_capacity(self.max_decisions, max_degree, self.top_k)
+        return (self.max_nodes or nodes, self.max_edges or edges)
+
+    @property
+    def route_hops(self) -> int:
+        return self.max_route_hops or self.max_decisions + 1
+
+    @property
+    def num_route_updates(self) -> int:
+        """Decoder updates per graph jump: every intermediate hop, unless capped or turned off."""
+        if not self.update_along_route:
+            return 0
+        full = self.route_hops - 1
+        return full if self.max_route_updates is None else min(self.max_route_updates, full)
+
+    @property
+    def max_trajectory_len(self) -> int:
+        return 1 + self.max_decisions * self.route_hops
+
+
+@struct.dataclass
+class DecisionRecord:
+    """What one decision emits (unbatched); stacked over decisions by the scan."""
+
+    logits: jax.Array  # [N] float32, LARGE_NEGATIVE on invalid actions
+    action_mask: jax.Array  # [N] bool
+    action: jax.Array  # [] int32 chosen slot
+    target: jax.Array  # [] int32 supervision slot
+    active: jax.Array  # [] bool the episode was still running (the loss counts it)
+    stop: jax.Array  # [] bool the action was STOP
+    num_nodes: jax.Array  # [] int32 graph nodes after expansion
+    route_hops: jax.Array  # [] int32 hops walked for this action
+    action_added: jax.Array  # [] int32 decision at which the chosen node entered the graph (earlier: a backtrack)
+
+
+class EpisodeCarry(NamedTuple):
+    """The scan carry of one episode."""
+
+    sim_state: SimState
+    decoder: DecoderState
+    graph: PlannerGraph
+    trajectory: Trajectory
+    dtw_row: DtwRow
+    key: jax.Array
+
+
+class Context(NamedTuple):
+    """Per-episode constants of a decision (closed over by the drivers' scanned bodies)."""
+
+    agent: Agent
+    params: Params
+    config: RolloutConfig
+    sim_params: SimParams
+    episode: EpisodeBatch
+    text: jax.Array  # [L, H] instruction encoding
+    mode: Mode
+
+
+def candidate_inputs(obs: Observation) -> jax.Array:
+    """[D, F + 128] view feature ++ direction feature of each candidate."""
+    return jnp.concatenate([obs.candidate_features, obs.candidate_angles], axis=-1)
+
+
+def select(pred: jax.Array, on_true, on_false):
+    """`on_true` where `pred`, else `on_false`, leaf by leaf (a pytree `jnp.where`)."""
+    return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
+
+
+def decoder_step(agent: Agent, params: Params, text: jax.Array, token_mask: jax.Array,
+                 state: DecoderState, obs: Observation) -> tuple[DecoderState, DecoderOutput]:
+    """One step of the co-grounding decoder on an observation."""
+    return agent.apply(
+        {"params": params}, state, text, token_mask, candidate_inputs(obs), obs.candidate_mask, method=Agent.decode,
+    )
+
+
+def decode(ctx: Context, state: DecoderState, obs: Observation) -> tuple[DecoderState, DecoderOutput]:
+    """`decoder_step` with the episode's instruction encoding."""
+    return decoder_step(ctx.agent, ctx.params, ctx.text, ctx.episode.token_mask, state, obs)
+
+
+def encode_batch(agent: Agent, params: Params, batch: EpisodeBatch) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """[B] instruction encodings: per-token contexts and the decoder's initial h, c."""
+    return jax.vmap(
+        lambda tokens, mask: agent.apply({"params": params}, tokens, mask, method=Agent.encode)
+    )(batch.tokens, batch.token_mask)
+
+
+def node_embeddings(ctx: Context, obs: Observation, out: DecoderOutput) -> tuple[jax.Array, jax.Array]:
+    """The location embedding [Dn] of the current viewpoint (its panorama, attended view and h_t)
+    and the candidates' embeddings [D, Dn]: the paper's two node networks."""
+    panorama = jnp.mean(obs.view_features, axis=0)  # [F]
+    location_inputs = jnp.concatenate([panorama, out.visual_context, out.h])
+    return ctx.agent.apply(
+        {"params": ctx.params}, location_inputs, candidate_inputs(obs), method=Agent.embed_nodes
+    )
+
+
+class Hop(NamedTuple):
+    """What walked hops leave for the decoder updates ([U] leading axis when pending)."""
+
+    state: SimState  # at the node the hop arrived at, facing along the hop
+    action_feature: jax.Array  # [F + 128] the hop's candidate input at the node it left
+    update: jax.Array  # [] bool an intermediate hop whose observation updates the decoder
+
+
+def walk(ctx: Context, carry: EpisodeCarry, hops: jax.Array, hop_mask: jax.Array) -> tuple[EpisodeCarry, Hop]:
+    """The moves of `walk_route`: the carry after walking, and the decoder updates still due
+    ([num_route_updates] hops; the carry's decoder already holds the last hop's feature)."""
+    graph = carry.graph
+
+    def one_hop(c: EpisodeCarry, inputs):
+        slot, real = inputs
+        obs = simulator.observe(ctx.sim_params, c.sim_state)
+        target_vp = graph.viewpoint[slot]
+        k = jnp.argmax(obs.candidate_mask & (obs.candidates == target_vp))
+        action_feature = candidate_inputs(obs)[k]
+        sim_state = simulator.step(ctx.sim_params, c.sim_state, target_vp)
+        traj = trajectory_lib.append(c.trajectory, sim_state)
+        dtw_row = supervision.dtw_extend(
+            c.dtw_row, ctx.sim_params.distances[sim_state.scan, sim_state.viewpoint, ctx.episode.path],
+            ctx.episode.path_mask,
+        )
+        decoder = c.decoder.replace(prev_action=action_feature)
+        new = c._replace(sim_state=sim_state, decoder=decoder, trajectory=traj, dtw_row=dtw_row)
+        return select(real, new, c), (sim_state, action_feature)
+
+    carry, (states, features) = jax.lax.scan(one_hop, carry, (hops, hop_mask))
+    num_updates = ctx.config.num_route_updates
+    # Intermediate hops are those followed by another real hop (masks are prefixes); take the
+    # last `num_updates` of them, in walking order.
+    num_hops = jnp.sum(hop_mask.astype(jnp.int32))
+    index = jnp.maximum(num_hops - 1 - num_updates, 0) + jnp.arange(num_updates)
+    use = index < num_hops - 1
+    index = jnp.minimum(index, hops.shape[0] - 1)
+    return carry, Hop(jax.tree.map(lambda x: x[index], states), features[index], use)
+
+
+def update_decoder(agent: Agent, params: Params, text: jax.Array, token_mask: jax.Array,
+                    sim_params: SimParams, decoder: DecoderState, hop: Hop) -> DecoderState:
+    """One decoder step on an intermediate hop's observation (a no-op unless `hop.update`)."""
+    obs = simulator.observe(sim_params, hop.state)
+    updated, _ = decoder_step(agent, params, text, token_mask, decoder.replace(prev_action=hop.action_feature), obs)
+    return select(hop.update, updated, decoder)
+
+
+def update_along_route(ctx: Context, decoder: DecoderState, pending: Hop, step: jax.Array | None) -> DecoderState:
+    """The pending decoder updates of a jump for one episode, in walking order; the last hop's
+    feature stays the decoder's previous action."""
+    if ctx.config.num_route_updates == 0:
+        return decoder
+
+    def update(d: DecoderState, h: Hop):
+        return update_decoder(ctx.agent, ctx.params, ctx.text, ctx.episode.token_mask, ctx.sim_params, d, h), None
+
+    final_action = decoder.prev_action
+    if exits_early(ctx):
+        # `use` is a prefix: stop after the last needed update (under vmap, the batch's last).
+        # After the last decision's jump the decoder state feeds no output: no update at all.
+        last = step is not None and step == ctx.config.max_decisions - 1
+        num_needed = jnp.where(last, 0, jnp.sum(pending.update.astype(jnp.int32)))
+
+        def update_while(state):
+            i, d = state
+            return i + 1, update(d, jax.tree.map(lambda x: x[i], pending))[0]
+
+        _, decoder = jax.lax.while_loop(lambda state: state[0] < num_needed, update_while, (0, decoder))
+    else:
+        decoder, _ = jax.lax.scan(update, decoder, pending)
+    return decoder.replace(prev_action=final_action)
+
+
+def walk_route(
+    ctx: Context, carry: EpisodeCarry, hops: jax.Array, hop_mask: jax.Array, step: jax.Array | None = None
+) -> EpisodeCarry:
+    """Walks node slots `hops` (masked) hop by hop in the simulator.
+
+    Every hop is a simulator step and is recorded in the trajectory. Then the decoder takes one
+    step on the observation of each intermediate node (all but the last hop's, whose
+    observation starts the next decision), at most `config.num_route_updates` of them: the last
+    ones before the target. The last hop's feature becomes the decoder's previous action.
+
+    Moving and updating are two loops so that the (cheap) walk covers every possible hop while
+    the (costly) decoder runs at most `num_route_updates` times. Under vmap every step of a scan
+    is computed for every episode, whether or not its route is that long; a greedy rollout stops
+    its update loop once no episode of the batch needs more (`early_exit`), and a sampled one
+    runs the batch's updates round by round outside the vmap (`rollout`, `_batch_route_updates`).
+
+    `step` (the decision's index, or None): with early exit, the last decision's jump updates
+    nothing, since the decoder state after it feeds no output.
+    """
+    carry, pending = walk(ctx, carry, hops, hop_mask)
+    return carry._replace(decoder=update_along_route(ctx, carry.decoder, pending, step))
+
+
+def exits_early(ctx: Context) -> bool:
+    """Whether the decision's loops stop once nothing is left to do (greedy rollouts only)."""
+    return ctx.config.early_exit and ctx.mode is Mode.ARGMAX
+
+
+class Perception(NamedTuple):
+    """What observing the current viewpoint and one decoder step give a decision."""
+
+    obs: Observation
+    decoder: DecoderState  # after the step
+    out: DecoderOutput  # h_t, text context, local logits
+    location: jax.Array  # [Dn] location embedding of the current viewpoint
+    candidates: jax.Array  # [D, Dn] candidate embeddings
+
+
+def observe_and_embed(ctx: Context, carry: EpisodeCarry) -> Perception:
+    """Phase 1: observe, one decoder step, the location and candidate embeddings."""
+    obs = simulator.observe(ctx.sim_params, carry.sim_state)
+    decoder, out = decode(ctx, carry.decoder, obs)
+    location, candidates = node_embeddings(ctx, obs, out)
+    return Perception(obs, decoder, out, location, candidates)
+
+
+def grow_graph(ctx: Context, graph: PlannerGraph, sim_state: SimState, seen: Perception,
+               step: jax.Array) -> PlannerGraph:
+    """Phase 2: visit the current node and expand with the top-K candidates (the local agent
+    keeps every candidate, so that its actions are all in the graph)."""
+    here, _ = graph_lib.find_slot(graph, sim_state.viewpoint)
+    graph = graph_lib.visit(graph, here, seen.location)
+    obs = seen.obs
+    top_k = ctx.config.top_k if ctx.agent.config.policy is PolicyKind.EGP else obs.candidates.shape[0]
+    return graph_lib.expand(
+        graph, obs.candidates, obs.candidate_mask, seen.candidates, obs.candidate_angles,
+        obs.candidate_distance, seen.out.local_logits, top_k, step,
+    )
+
+
+def score_actions(ctx: Context, graph: PlannerGraph, seen: Perception) -> tuple[jax.Array, jax.Array]:
+    """Phase 3: logits [N] over the graph's slots (LARGE_NEGATIVE off the valid actions) and the
+    valid-action mask [N]. The current slot is STOP."""
+    n, current, out = graph.max_nodes, graph.current, seen.out
+    if ctx.agent.config.policy is PolicyKind.EGP:
+        plan = ctx.agent.apply(
+            {"params": ctx.params}, graph, jnp.concatenate([out.h, out.text_context]), method=Agent.plan
+        )
+        return jnp.where(plan.action_mask, plan.logits, LARGE_NEGATIVE), plan.action_mask
+    cand_slot, found = jax.vmap(lambda vp: graph_lib.find_slot(graph, vp))(seen.obs.candidates)
+    found = found & seen.obs.candidate_mask
+    at = jnp.where(found, cand_slot, n)  # unfound candidates scatter out of range: dropped
+    logits = jnp.full((n,), LARGE_NEGATIVE).at[at].set(out.local_logits, mode="drop").at[current].set(out.stop_logit)
+    action_mask = jnp.zeros((n,), bool).at[at].set(True, mode="drop").at[current].set(True)
+    return logits, action_mask
+
+
+def known_routes(ctx: Context, graph: PlannerGraph) -> tuple[jax.Array, jax.Array]:
+    """The shortest known route from the current node to every slot: slots [N, H] and masks
+    [N, H] (H = `config.route_hops`; see `graph.route`)."""
+    return jax.vmap(lambda t: graph_lib.route(graph, graph.current, t, ctx.config.route_hops))(
+        jnp.arange(graph.max_nodes))
+
+
+def supervision_target(ctx: Context, carry: EpisodeCarry, graph: PlannerGraph, action_mask: jax.Array,
+                       routes: jax.Array, route_masks: jax.Array) -> jax.Array:
+    """Phase 4: the [] int32 slot the policy is trained toward (`config.supervision`; STOP for
+    an episode without a reference path)."""
+    inputs = TargetInputs(
+        action_mask=action_mask, current=graph.current, node_viewpoint=graph.viewpoint,
+        route_distance=graph.route_distance[graph.current], route_viewpoints=graph.viewpoint[routes],
+        route_mask=route_masks, distances=ctx.sim_params.distances[carry.sim_state.scan], path=ctx.episode.path,
+        path_mask=ctx.episode.path_mask, goal=ctx.episode.goal, dtw_row=carry.dtw_row,
+    )
+    return jnp.where(ctx.episode.has_reference, supervision.target(ctx.config.supervision, inputs), graph.current)
+
+
+def choose_action(ctx: Context, logits: jax.Array, key: jax.Array) -> jax.Array:
+    """Phase 5, the choice: [] int32, sampled (`Mode.SAMPLE`) or the argmax.
+
+    Sampling is `jax.random.categorical` (argmax of logits + Gumbel noise) with the noise drawn
+    for the full capacity, so a graph held in fewer slots (`capacity_chunks`) samples the same.
+    """
+    if ctx.mode is Mode.SAMPLE:
+        noise = jax.random.gumbel(key, (ctx.config.capacity(ctx.sim_params.max_degree)[0],))[: logits.shape[0]]
+        return jnp.argmax(jax.lax.stop_gradient(logits) + noise).astype(jnp.int32)
+    return jnp.argmax(logits).astype(jnp.int32)
+
+
+def decide(ctx: Context, carry: EpisodeCarry, step: jax.Array) -> tuple[EpisodeCarry, DecisionRecord, Hop]:
+    """One decision (the phases above) up to the jump's decoder updates, which it returns
+    (their `update` is False unless the episode walked a route with intermediate hops):
+    applying them afterwards to the returned carry's decoder completes the decision."""
+    cfg = ctx.config
+    sim_state = carry.sim_state
+    seen = observe_and_embed(ctx, carry)
+    graph = grow_graph(ctx, carry.graph, sim_state, seen, step)
+    logits, action_mask = score_actions(ctx, graph, seen)
+    routes, route_masks = known_routes(ctx, graph)
+    target = supervision_target(ctx, carry, graph, action_mask, routes, route_masks)
+    key, sample_key = jax.random.split(carry.key)
+    action = choose_action(ctx, logits, sample_key)
+    current = graph.current
+    stop = action == current
+
+    active = ~sim_state.ended
+    moved = carry._replace(decoder=seen.decoder, graph=graph, key=key)
+    # A finished episode walks nothing (its result is discarded below): under vmap, its route
+    # would otherwise lengthen the batch's early-exit loops. Stopping walks nothing either, so
+    # only a walked jump leaves decoder updates due, and they commute with the selects below.
+    walked, pending = walk(ctx, moved, routes[action], route_masks[action] & (action != current) & active)
+    stopped = moved._replace(sim_state=simulator.end(sim_state))
+    new = select(stop, stopped, walked)
+    # The decision budget is spent: the episode ends where it stands.
+    new = new._replace(sim_state=select(step == cfg.max_decisions - 1, simulator.end(new.sim_state), new.sim_state))
+
+    record = DecisionRecord(
+        logits=logits, action_mask=action_mask, action=action, target=target, active=active,
+        stop=stop & active, num_nodes=jnp.sum(graph.node_mask.astype(jnp.int32)),
+        route_hops=jnp.where(stop | ~active, 0, jnp.sum(route_masks[action].astype(jnp.int32))),
+        action_added=graph.step_added[action],
+    )
+    record = select(active, record, inactive_record(carry.graph))
+    return select(active, new, carry._replace(key=key)), record, pending
+
+
+def decision_step(ctx: Context, carry: EpisodeCarry, step: jax.Array) -> tuple[EpisodeCarry, DecisionRecord]:
+    """One whole decision of one episode (see the module docstring); a no-op once it ended."""
+    carry, record, pending = decide(ctx, carry, step)
+    return carry._replace(decoder=update_along_route(ctx, carry.decoder, pending, step)), record
+
+
+def inactive_record(graph: PlannerGraph) -> DecisionRecord:
+    """What a decision after the episode ended records: no valid action, nothing walked."""
+    n = graph.max_nodes
+    return DecisionRecord(
+        logits=jnp.full((n,), LARGE_NEGATIVE), action_mask=jnp.zeros((n,), bool), action=graph.current,
+        target=graph.current, active=jnp.zeros((), bool), stop=jnp.zeros((), bool),
+        num_nodes=jnp.sum(graph.node_mask.astype(jnp.int32)), route_hops=jnp.zeros((), jnp.int32),
+        action_added=graph.step_added[graph.current],
+    )
+
+
+def start_episode(
+    agent: Agent, config: RolloutConfig, sim_params: SimParams, episode: EpisodeBatch,
+    h0: jax.Array, c0: jax.Array, key: jax.Array, capacity: tuple[int, int] | None = None,
+) -> EpisodeCarry:
+    """The carry of one episode before its first decision (unbatched), given its encoding; the
+    graph has `capacity` (nodes, edges) slots, by default `config.capacity`."""
+    feature_size = sim_params.feature_size + simulator.ANGLE_FEATURE_SIZE
+    decoder = DecoderState(h=h0, c=c0, prev_action=jnp.zeros((feature_size,), jnp.float32))
+    sim_state = simulator.reset(sim_params, episode)
+    max_nodes, max_edges = capacity or config.capacity(sim_params.max_degree)
+    graph = graph_lib.init(
+        max_nodes, max_edges, agent.config.node_dim, simulator.ANGLE_FEATURE_SIZE, sim_state.viewpoint,
+        jnp.zeros((agent.config.node_dim,), jnp.float32),
+    )
+    dtw_row = supervision.dtw_extend(
+        supervision.dtw_init(episode.path.shape[0]),
+        sim_params.distances[episode.scan, episode.start, episode.path], episode.path_mask,
+    )
+    return EpisodeCarry(
+        sim_state=sim_state, decoder=decoder, graph=graph,
+        trajectory=trajectory_lib.start(sim_state, config.max_trajectory_len), dtw_row=dtw_row, key=key,
+    )
+
+
+def init_params(agent: Agent, config: RolloutConfig, sim_params: SimParams, episode: EpisodeBatch, key: jax.Array):
+    """Initialises every parameter of `agent` on one (unbatched) episode's shapes."""
+    d = sim_params.max_degree
+    feature_size = sim_params.feature_size + simulator.ANGLE_FEATURE_SIZE
+    max_nodes, max_edges = config.capacity(sim_params.max_degree)
+    node_dim = agent.config.node_dim
+    graph = graph_lib.init(
+        max_nodes, max_edges, node_dim, simulator.ANGLE_FEATURE_SIZE, episode.start, jnp.zeros((node_dim,))
+    )
+    location_dim = sim_params.feature_size + feature_size + agent.config.hidden_dim
+    # Jitted: initialising op by op would dispatch every planner op eagerly (tens of seconds).
+    init = jax.jit(
+        lambda k, tokens, token_mask, g: agent.init(
+            k, tokens, token_mask, jnp.zeros((d, feature_size)), jnp.ones((d,), bool), jnp.zeros((location_dim,)), g
+        )["params"]
+    )
+    return init(key, episode.tokens, episode.token_mask, graph)

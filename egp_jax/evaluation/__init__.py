@@ -1,0 +1,3 @@
+"""Evaluation: jitted metrics, the offline scorer of submission files, reference agents and
+the batched evaluation of whole splits.
+"""

@@ -1,0 +1,3 @@
+"""Training: the jitted train step and loop, run folders, orbax checkpoints and data-parallel
+sharding.
+"""
