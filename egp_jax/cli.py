@@ -60,22 +60,12 @@ def _cmd_agent(args):
     print(json.dumps(summary, sort_keys=True))
 
 
-def _compilation_cache():
-    """Persistent XLA cache: a resumed run, `eval` and `viz` reuse the training compile."""
-    import os
-
-
-    cache = os.environ.get("EGP_COMPILATION_CACHE", os.path.expanduser("~/.cache/egp_jax/xla"))
-    if cache:
-        xla_setup.enable_compilation_cache(cache)
-
-
 def _cmd_train(args):
     from egp_jax import config as config_lib
     from egp_jax import presets as configs
     from egp_jax.training import train
 
-    _compilation_cache()
+    xla_setup.enable_default_compilation_cache()
 
     cfg = configs.get(args.config)
     sets = list(args.set or [])
@@ -92,7 +82,7 @@ def _cmd_train(args):
 def _cmd_eval(args):
     from egp_jax.evaluation import evaluate
 
-    _compilation_cache()
+    xla_setup.enable_default_compilation_cache()
 
     evaluate.evaluate_run(
         args.run, splits=args.split, checkpoint=args.checkpoint, out_dir=args.out, devices=args.devices,
@@ -102,7 +92,7 @@ def _cmd_eval(args):
 def _cmd_viz(args):
     from egp_jax import viz
 
-    _compilation_cache()
+    xla_setup.enable_default_compilation_cache()
 
     paths = viz.visualize_run(args.run, split=args.split, num_episodes=args.episodes, out_dir=args.out)
     for p in paths:

@@ -45,3 +45,13 @@ def enable_compilation_cache(cache_dir: str | pathlib.Path) -> None:
     pathlib.Path(cache_dir).mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(cache_dir))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def enable_default_compilation_cache() -> str | None:
+    """The persistent compilation cache of the project's entry points: `$EGP_COMPILATION_CACHE`
+    (empty: off), by default `~/.cache/egp_jax/xla`, so that a resumed run, `egp eval` and
+    `egp viz` reuse the training compile. Returns the folder, or None when off."""
+    cache = os.environ.get("EGP_COMPILATION_CACHE", os.path.expanduser("~/.cache/egp_jax/xla"))
+    if cache:
+        enable_compilation_cache(cache)
+    return cache or None

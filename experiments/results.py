@@ -48,6 +48,7 @@ import numpy as np
 
 from egp_jax import config as config_lib
 from egp_jax import presets as configs
+from egp_jax import xla_setup
 from egp_jax.config import Config
 from egp_jax.evaluation import evaluate
 from egp_jax.training import parallel, runs, train
@@ -835,9 +836,7 @@ def main(argv: list[str] | None = None) -> None:
         table = get_table(args.table)
     except ValueError as err:
         parser.error(str(err))
-    from egp_jax import cli
-
-    cli._compilation_cache()
+    xla_setup.enable_default_compilation_cache()
     record = None if str(args.record) == "none" else args.record
     run_table(table, out=args.out, record=record, only=args.only.split(",") if args.only else None,
               seeds=args.seeds, data_dir=args.data, report_only=args.report, measure=args.measure,

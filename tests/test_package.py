@@ -19,3 +19,111 @@ def test_importing_the_library_leaves_xla_flags_alone():
     out = subprocess.run([sys.executable, "-c", code], env=dict(env, XLA_FLAGS="--xla_dump_to=/tmp/x"),
                          capture_output=True, text=True, timeout=120)
     assert out.stdout.split() == ["--xla_dump_to=/tmp/x", "--xla_cpu_multi_thread_eigen=false"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Layers: a module imports only from its own layer or those below it, and nothing imports in a
+# circle. From the bottom: foundations, the world and its data, the evolving graph and planner,
+# the agent and its rollout, configs and presets, scoring and the learning step with its run
+# folders, split evaluation, pictures, the training loop, the command line.
+
+import ast  # noqa: E402
+
+LAYERS = (
+    ("errors", "initializers", "xla_setup"),
+    ("env",),
+    ("planning",),
+    ("agent",),
+    ("config", "presets"),
+    ("evaluation.metrics", "evaluation.scoring", "evaluation.reference_agents",
+     "training.parallel", "training.checkpoint", "training.state", "training.runs"),
+    ("evaluation.evaluate",),
+    ("viz",),
+    ("training.train",),
+    ("cli", "__main__"),
+)
+PACKAGE = REPO / "egp_jax"
+
+
+def _module_name(path: pathlib.Path) -> str:
+    parts = path.relative_to(PACKAGE).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _layer(module: str) -> int:
+    best, depth = None, -1
+    for i, names in enumerate(LAYERS):
+        for name in names:
+            if (module == name or module.startswith(name + ".")) and name.count(".") > depth:
+                best, depth = i, name.count(".")
+    if best is None:
+        raise AssertionError(f"egp_jax.{module} is in no layer of tests/test_package.py: place it")
+    return best
+
+
+def _imports(path: pathlib.Path) -> set[str]:
+    """The egp_jax modules a file imports (a `from egp_jax.x import y` names module x.y when
+    y is a module, else x)."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "egp_jax":
+            base = node.module.removeprefix("egp_jax").lstrip(".")
+            for alias in node.names:
+                full = f"{base}.{alias.name}".lstrip(".")
+                is_module = (PACKAGE / full.replace(".", "/")).with_suffix(".py").is_file() or (
+                    PACKAGE / full.replace(".", "/")).is_dir()
+                out.add(full if is_module else base)
+        elif isinstance(node, ast.Import):
+            out.update(a.name.removeprefix("egp_jax.") for a in node.names if a.name.startswith("egp_jax."))
+    out.discard("")
+    return out
+
+
+def test_imports_follow_the_layers():
+    graph = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        module = _module_name(path)
+        if module == "":  # the package face re-exports from anywhere
+            continue
+        graph[module] = _imports(path)
+        for target in graph[module]:
+            assert _layer(target) <= _layer(module), (
+                f"egp_jax.{module} (layer {_layer(module)}) imports egp_jax.{target} (layer {_layer(target)})")
+    # No circles, within a layer either (depth-first search).
+    state: dict[str, int] = {}
+
+    def visit(module, trail):
+        state[module] = 1
+        for target in graph.get(module, ()):
+            target = target if target in graph else next((m for m in graph if target.startswith(m + ".")), target)
+            if state.get(target) == 1:
+                raise AssertionError("import circle: " + " -> ".join([*trail, module, target]))
+            if state.get(target) is None and target in graph:
+                visit(target, [*trail, module])
+        state[module] = 2
+
+    for module in graph:
+        if module not in state:
+            visit(module, [])
+
+
+def test_no_module_uses_another_modules_private_names():
+    offences = []
+    for path in sorted([*PACKAGE.rglob("*.py"), *(REPO / "experiments").rglob("*.py")]):
+        tree = ast.parse(path.read_text())
+        modules = set()  # local names bound to project modules
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] in ("egp_jax", "experiments"):
+                for alias in node.names:
+                    if alias.name.startswith("_") and not alias.name.startswith("__"):
+                        offences.append(f"{path.relative_to(REPO)}: from {node.module} import {alias.name}")
+                    modules.add(alias.asname or alias.name)
+            elif isinstance(node, ast.Import):
+                for alias in node.names:
+                    if alias.name.split(".")[0] in ("egp_jax", "experiments") and alias.asname:
+                        modules.add(alias.asname)
+        for node in ast.walk(tree):
+            if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in modules
+                    and node.attr.startswith("_") and not node.attr.startswith("__")):
+                offences.append(f"{path.relative_to(REPO)}:{node.lineno}: {node.value.id}.{node.attr}")
+    assert not offences, "\n".join(offences)

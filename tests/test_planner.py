@@ -116,6 +116,15 @@ def test_output_contract(graph, name):
     assert np.all(np.asarray(out.logits)[valid] > LARGE_NEGATIVE / 2)
     assert np.all(np.asarray(out.node_embedding)[~np.asarray(graph.node_mask)] == 0.0)
     pooling = np.asarray(out.pooling)
+    # The proxy graphs GNN_P planned on, per channel, are the pooled tensors of the output's A.
+    assert out.proxy.node_embedding.shape == (c, p, graph.node_embedding.shape[1])
+    assert out.proxy.connectivity.shape == (c, NUM_EDGE_TYPES, p, p)
+    if name != "full_graph":
+        nodes = jnp.where(graph.node_mask[:, None], graph.node_embedding, 0.0)
+        for k in range(c):
+            again = pool(out.pooling[k], nodes, edges_from_graph(graph))
+            for field in ("node_embedding", "connectivity", "edge_feature"):
+                np.testing.assert_allclose(getattr(out.proxy, field)[k], getattr(again, field), rtol=1e-5, atol=1e-6)
     if name == "full_graph":
         assert np.all(pooling == 0.0)
     elif name == "nodes":

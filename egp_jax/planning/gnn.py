@@ -38,7 +38,7 @@ masked edges carry no message, and padded node rows of the output are zero.
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -227,6 +227,72 @@ class _TypedKernel(nn.Module):
         return kernel, bias
 
 
+def _stacked_kernels(pairs: list[tuple[jax.Array, jax.Array]], d: int) -> jax.Array:
+    """P (at_dst, at_src) kernel pairs, each [Din, F, d], as one matrix K [F * P * Din, 2d]."""
+    k = jnp.stack([jnp.stack(pair, axis=2) for pair in pairs])  # [P, Din, F, 2, d]
+    return jnp.transpose(k, (2, 0, 1, 3, 4)).reshape(-1, 2 * d)
+
+
+def _typed_pair(weight: jax.Array, inputs: list[jax.Array], kernel: jax.Array, dtype) -> tuple[jax.Array, jax.Array]:
+    """Both ends' pre-activations [E, d] of typed edges from one product: (one_hot(type) ⊗
+    [inputs]) @ K computes only each edge's own type (its `weight` row is one-hot)."""
+    num_edges, d = weight.shape[0], kernel.shape[-1] // 2
+    x = jnp.concatenate(inputs, axis=-1).astype(dtype)  # [E, P Din]
+    y = (weight[:, :, None].astype(dtype) * x[:, None, :]).reshape(num_edges, -1) @ kernel
+    return y[:, :d], y[:, d:]
+
+
+def _project(x: jax.Array, kernel: jax.Array, dtype) -> jax.Array:
+    """x [..., Din] through per-type kernels [Din, T, d] -> [..., T, d]."""
+    return jnp.einsum("...i,itd->...td", x.astype(dtype), kernel)
+
+
+class _MessageFunctions(NamedTuple):
+    """The message functions' weights and the edge terms every step reuses (one GNN call).
+
+    Types [0, F) are received at dst (M), types [F, 2F) at src (Mᵀ)."""
+
+    receiver: jax.Array  # [d, 2F, d] v_receiver's kernels
+    sender: jax.Array  # [d, 2F, d] v_sender's kernels
+    node_kernel: jax.Array | None  # typed edges: both nodes' kernels stacked, [2 F 2 d, 2d]
+    edge_at_dst: jax.Array  # [E, d] typed, or [E, F, d]: the e_1 term of messages received at dst
+    edge_at_src: jax.Array  # the same, received at src
+
+
+def _pre_activations(h: jax.Array, fns: _MessageFunctions, edges: EdgeList, weight: jax.Array,
+                     incidence: Incidence, project_on_edges: bool, dtype) -> tuple[jax.Array, jax.Array]:
+    """The message functions' inputs of one step, at each edge's dst and src end."""
+    num_types = edges.num_types
+    of_m, of_mt = slice(0, num_types), slice(num_types, 2 * num_types)
+    typed = edges.edge_type is not None
+    if project_on_edges:
+        h_src, h_dst = incidence.gather(h, "src"), incidence.gather(h, "dst")  # [E, d]
+        if typed:
+            at_dst, at_src = _typed_pair(weight, [h_dst, h_src], fns.node_kernel, dtype)
+        else:
+            at_dst = _project(h_dst, fns.receiver[:, of_m], dtype) + _project(h_src, fns.sender[:, of_m], dtype)
+            at_src = _project(h_src, fns.receiver[:, of_mt], dtype) + _project(h_dst, fns.sender[:, of_mt], dtype)
+    else:
+        if typed:
+            edge_type = jnp.clip(edges.edge_type, 0, num_types - 1)
+            take = lambda x, end: incidence.gather_typed(x, end, edge_type)  # noqa: E731
+        else:
+            take = incidence.gather
+        as_receiver, as_sender = _project(h, fns.receiver, dtype), _project(h, fns.sender, dtype)  # [N, 2F, d]
+        at_dst = take(as_receiver[:, of_m], "dst") + take(as_sender[:, of_m], "src")
+        at_src = take(as_receiver[:, of_mt], "src") + take(as_sender[:, of_mt], "dst")
+    return at_dst + fns.edge_at_dst, at_src + fns.edge_at_src
+
+
+def _deliver(pre_activation: jax.Array, end: str, edges: EdgeList, weight: jax.Array, incidence: Incidence,
+             act: Callable[[jax.Array], jax.Array]) -> jax.Array:
+    """Messages [E, (F,) d] -> [N, d] summed at the receiving `end`; masked edges carry none."""
+    typed = edges.edge_type is not None
+    message = act(pre_activation) if typed else jnp.einsum("ef,efd->ed", weight, act(pre_activation))
+    message = jnp.where(edges.mask[:, None], message, 0.0)
+    return incidence.scatter_sum(message, end)
+
+
 class GNN(nn.Module):
     """GNN(G, r; K, d): input network, K typed message-passing steps, output map.
 
@@ -264,79 +330,55 @@ class GNN(nn.Module):
         Returns:
           [N, out_dim] refined node vectors, zero on padded nodes.
         """
-        num_nodes = nodes.shape[0]
-        num_types = edges.num_types
-        num_edges = edges.src.shape[0]
-        d = self.hidden_dim
-        act = self.activation
+        num_nodes, num_edges, num_types = nodes.shape[0], edges.src.shape[0], edges.num_types
+        d, act = self.hidden_dim, self.activation
         dense = dict(dtype=self.dtype, param_dtype=self.param_dtype)
         nodes = jnp.where(node_mask[:, None], nodes, 0.0)
-        feature = jnp.where(edges.mask[:, None], edges.feature, 0.0)
         weight = jnp.where(edges.mask[:, None], edges.weight, 0.0)
         incidence = Incidence.of(edges, num_nodes)
 
+        # Input network f_in on the nodes.
         node_context = nn.Dense(d, use_bias=False, name="node_context", **dense)(context)
         h = act(nn.Dense(d, name="node_input", **dense)(nodes) + node_context[None, :])
         if self.num_steps > 0:
-            edge_context = nn.Dense(d, use_bias=False, name="edge_context", **dense)(context)
-            e1 = act(nn.Dense(d, name="edge_input", **dense)(feature) + edge_context[None, :])
-            # Types [0, F) are received at dst (M), types [F, 2F) at src (Mᵀ).
-            typed_kernel = functools.partial(_TypedKernel, 2 * num_types, d, param_dtype=self.param_dtype)
-            edge_kernel, edge_bias = typed_kernel(use_bias=True, name="message_edge")(d)  # [d, 2F, d], [2F, d]
-            receiver, _ = typed_kernel(name="message_receiver")(d)
-            sender, _ = typed_kernel(name="message_sender")(d)
-            dtype = self.dtype or jnp.result_type(h, receiver)
-            edge_kernel, edge_bias, receiver, sender = (x.astype(dtype) for x in (edge_kernel, edge_bias, receiver, sender))
+            fns, dtype = self._message_functions(edges, weight, context, h)
             aggregator = nn.GRUCell(d, recurrent_kernel_init=TORCH_RNN_INIT, name="aggregator", **dense)
-            of_m, of_mt = slice(0, num_types), slice(num_types, 2 * num_types)  # M types, Mᵀ types
-            project = lambda x, kernel: jnp.einsum("...i,itd->...td", x.astype(dtype), kernel)  # noqa: E731
             typed = edges.edge_type is not None
-            if typed:
-                # Each typed edge carries one message function per end, of its own type (its
-                # weight row is one-hot): [at_dst, at_src] = (one_hot(type) ⊗ inputs) @ K, with K
-                # the per-type kernels stacked, gives both ends' pre-activations [E, d] in one
-                # product, computing no other type's.
-                def stacked(*pairs):  # P (at_dst, at_src) kernel pairs [Din, F, d] -> K [F P Din, 2d]
-                    k = jnp.stack([jnp.stack(p, axis=2) for p in pairs])  # [P, Din, F, 2, d]
-                    return jnp.transpose(k, (2, 0, 1, 3, 4)).reshape(-1, 2 * d)
-
-                def typed_pair(inputs, k):  # inputs: P arrays [E, Din] -> at_dst, at_src [E, d]
-                    x = jnp.concatenate(inputs, axis=-1).astype(dtype)  # [E, P Din]
-                    y = (weight[:, :, None].astype(dtype) * x[:, None, :]).reshape(num_edges, -1) @ k
-                    return y[:, :d], y[:, d:]
-
-                edge_at_dst, edge_at_src = typed_pair([e1], stacked((edge_kernel[:, of_m], edge_kernel[:, of_mt])))
-                bias = weight.astype(dtype) @ jnp.concatenate([edge_bias[of_m], edge_bias[of_mt]], axis=-1)  # [E, 2d]
-                edge_at_dst, edge_at_src = edge_at_dst + bias[:, :d], edge_at_src + bias[:, d:]
-                # v_dst enters the M message (received at dst) as receiver and the Mᵀ message
-                # (received at src) as sender; v_src the other way round. Stacked once for all steps.
-                node_kernel = stacked((receiver[:, of_m], sender[:, of_mt]), (sender[:, of_m], receiver[:, of_mt]))
-                edge_type = jnp.clip(edges.edge_type, 0, num_types - 1)
-                take = lambda x, end: incidence.gather_typed(x, end, edge_type)  # noqa: E731
-            else:
-                edge_term = project(e1, edge_kernel) + edge_bias[None]  # [E, 2F, d]
-                edge_at_dst, edge_at_src = edge_term[:, of_m], edge_term[:, of_mt]
-                take = incidence.gather
-
-            def deliver(pre_activation, end):  # [E, (F,) d] -> [N, d] summed at the receivers
-                message = act(pre_activation) if typed else jnp.einsum("ef,efd->ed", weight, act(pre_activation))
-                message = jnp.where(edges.mask[:, None], message, 0.0)
-                return incidence.scatter_sum(message, end)
-
             project_on_edges = _project_on_edges(num_nodes, num_edges, num_types, d, typed, incidence)
             for _ in range(self.num_steps):
-                if project_on_edges:
-                    h_src, h_dst = incidence.gather(h, "src"), incidence.gather(h, "dst")  # [E, d]
-                    if typed:
-                        at_dst, at_src = typed_pair([h_dst, h_src], node_kernel)
-                    else:
-                        at_dst = project(h_dst, receiver[:, of_m]) + project(h_src, sender[:, of_m])
-                        at_src = project(h_src, receiver[:, of_mt]) + project(h_dst, sender[:, of_mt])
-                else:
-                    as_receiver, as_sender = project(h, receiver), project(h, sender)  # [N, 2F, d]
-                    at_dst = take(as_receiver[:, of_m], "dst") + take(as_sender[:, of_m], "src")
-                    at_src = take(as_receiver[:, of_mt], "src") + take(as_sender[:, of_mt], "dst")
-                at_dst, at_src = at_dst + edge_at_dst, at_src + edge_at_src
-                h, _ = aggregator(h, deliver(at_dst, "dst") + deliver(at_src, "src"))
+                at_dst, at_src = _pre_activations(h, fns, edges, weight, incidence, project_on_edges, dtype)
+                received = (_deliver(at_dst, "dst", edges, weight, incidence, act)
+                            + _deliver(at_src, "src", edges, weight, incidence, act))
+                h, _ = aggregator(h, received)
         out = nn.Dense(self.out_dim, use_bias=self.out_bias, name="output", **dense)(h)
         return jnp.where(node_mask[:, None], out, 0.0)
+
+    def _message_functions(self, edges: EdgeList, weight: jax.Array, context: jax.Array,
+                           h: jax.Array) -> tuple[_MessageFunctions, Any]:
+        """f_in on the edges and the message functions' weights (one per type and receiving end)."""
+        d, act, num_types = self.hidden_dim, self.activation, edges.num_types
+        dense = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        feature = jnp.where(edges.mask[:, None], edges.feature, 0.0)
+        edge_context = nn.Dense(d, use_bias=False, name="edge_context", **dense)(context)
+        e1 = act(nn.Dense(d, name="edge_input", **dense)(feature) + edge_context[None, :])
+        typed_kernel = functools.partial(_TypedKernel, 2 * num_types, d, param_dtype=self.param_dtype)
+        edge_kernel, edge_bias = typed_kernel(use_bias=True, name="message_edge")(d)  # [d, 2F, d], [2F, d]
+        receiver, _ = typed_kernel(name="message_receiver")(d)
+        sender, _ = typed_kernel(name="message_sender")(d)
+        dtype = self.dtype or jnp.result_type(h, receiver)
+        edge_kernel, edge_bias, receiver, sender = (x.astype(dtype) for x in (edge_kernel, edge_bias, receiver, sender))
+        of_m, of_mt = slice(0, num_types), slice(num_types, 2 * num_types)
+        if edges.edge_type is not None:
+            # Each typed edge carries one message function per end, of its own type. v_dst enters
+            # the M message (received at dst) as receiver and the Mᵀ message (received at src)
+            # as sender; v_src the other way round. Stacked once for all steps.
+            edge_pairs = _stacked_kernels([(edge_kernel[:, of_m], edge_kernel[:, of_mt])], d)
+            at_dst, at_src = _typed_pair(weight, [e1], edge_pairs, dtype)
+            bias = weight.astype(dtype) @ jnp.concatenate([edge_bias[of_m], edge_bias[of_mt]], axis=-1)  # [E, 2d]
+            node_kernel = _stacked_kernels(
+                [(receiver[:, of_m], sender[:, of_mt]), (sender[:, of_m], receiver[:, of_mt])], d)
+            fns = _MessageFunctions(receiver, sender, node_kernel, at_dst + bias[:, :d], at_src + bias[:, d:])
+        else:
+            edge_term = _project(e1, edge_kernel, dtype) + edge_bias[None]  # [E, 2F, d]
+            fns = _MessageFunctions(receiver, sender, None, edge_term[:, of_m], edge_term[:, of_mt])
+        return fns, dtype

@@ -32,6 +32,7 @@ Storage is O(N + E) apart from the two [N, N] scalar route tables.
 from __future__ import annotations
 
 import enum
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -348,7 +349,17 @@ def expand(
     Returns:
       The expanded graph.
     """
-    n, e = graph.max_nodes, graph.max_edges
+    _check_candidates(graph, cand_viewpoint, cand_mask, cand_embedding, cand_edge_feature, cand_length, cand_score,
+                      top_k)
+    ranked = _rank_candidates(graph, cand_viewpoint, cand_mask, cand_embedding, cand_edge_feature, cand_length,
+                              cand_score, top_k)
+    needs = _candidate_needs(graph, ranked)
+    admitted, node_ordinal, edge_ordinal, dropped = _admit(graph, ranked, needs)
+    return _write_candidates(graph, ranked, needs, admitted, node_ordinal, edge_ordinal, dropped, step)
+
+
+def _check_candidates(graph, cand_viewpoint, cand_mask, cand_embedding, cand_edge_feature, cand_length, cand_score,
+                      top_k) -> None:
     d = cand_viewpoint.shape[0]
     if top_k < 1:
         raise ValueError(f"expand needs top_k >= 1, got {top_k}")
@@ -361,41 +372,78 @@ def expand(
     for name, value in (("cand_mask", cand_mask), ("cand_length", cand_length), ("cand_score", cand_score)):
         if value.shape != (d,):
             raise ValueError(f"{name} has shape {value.shape}, expected ({d},)")
-    current = graph.current
-    index = jnp.arange(d)
 
-    valid = cand_mask & (cand_viewpoint != graph.viewpoint[current])
+
+class _Ranked(NamedTuple):
+    """`expand`'s candidates in rank order (the kept ones first, best first)."""
+
+    selected: jax.Array  # [D] bool kept: valid and within the top K
+    viewpoint: jax.Array  # [D] int32
+    embedding: jax.Array  # [D, Dn] float32
+    feature: jax.Array  # [D, De] float32
+    length: jax.Array  # [D] float32
+
+
+def _rank_candidates(graph, cand_viewpoint, cand_mask, cand_embedding, cand_edge_feature, cand_length, cand_score,
+                     top_k) -> _Ranked:
+    """The valid candidates (masked, not the current viewpoint, first copy of a repeated one),
+    the best `top_k` of them selected, all in rank order so that under overflow the best
+    candidates are the ones kept."""
+    d = cand_viewpoint.shape[0]
+    index = jnp.arange(d)
+    valid = cand_mask & (cand_viewpoint != graph.viewpoint[graph.current])
     beats, _ = _rank_by_score(cand_score, valid)
     repeated = jnp.any(beats & (cand_viewpoint[None, :] == cand_viewpoint[:, None]), axis=1)
     valid = valid & ~repeated
     _, rank = _rank_by_score(cand_score, valid)
     selected = valid & (rank < top_k)
-    # Work in rank order so that under overflow the best candidates are the ones kept.
     order = jnp.argsort(jnp.where(selected, rank, d + index))
-    selected = selected[order]
-    viewpoint = cand_viewpoint[order]
-    embedding = cand_embedding[order].astype(jnp.float32)
-    feature = cand_edge_feature[order].astype(jnp.float32)
-    length = cand_length[order].astype(jnp.float32)
+    return _Ranked(
+        selected=selected[order], viewpoint=cand_viewpoint[order], embedding=cand_embedding[order].astype(jnp.float32),
+        feature=cand_edge_feature[order].astype(jnp.float32), length=cand_length[order].astype(jnp.float32),
+    )
 
-    match = graph.node_mask[None, :] & (graph.viewpoint[None, :] == viewpoint[:, None])  # [D, N]
+
+class _Needs(NamedTuple):
+    """What each ranked candidate needs written: a node slot and 0, 1 or 2 edges."""
+
+    found: jax.Array  # [D] bool the viewpoint already has a slot
+    found_slot: jax.Array  # [D] int32 that slot (meaningless where not found)
+    found_visited: jax.Array  # [D] bool the slot is a visited node
+    node: jax.Array  # [D] bool a new node slot
+    edges: jax.Array  # [D] int32 new edges
+
+
+def _candidate_needs(graph: PlannerGraph, ranked: _Ranked) -> _Needs:
+    """A new viewpoint needs a slot and a FRONTIER edge; a known frontier node the FRONTIER edge
+    from the current node if it lacks one; a known visited node a FORWARD + BACKWARD pair if the
+    two are not joined yet."""
+    current = graph.current
+    match = graph.node_mask[None, :] & (graph.viewpoint[None, :] == ranked.viewpoint[:, None])  # [D, N]
     found = jnp.any(match, axis=1)
     found_slot = jnp.argmax(match, axis=1).astype(jnp.int32)
     found_visited = found & graph.visited[found_slot]
     src, dst, live = graph.edge_src[None, :], graph.edge_dst[None, :], graph.edge_mask[None, :]
     out_exists = jnp.any(live & (src == current) & (dst == found_slot[:, None]), axis=1)
     in_exists = jnp.any(live & (src == found_slot[:, None]) & (dst == current), axis=1)
-
-    need_node = selected & ~found
-    need_edges = jnp.where(
+    selected = ranked.selected
+    edges = jnp.where(
         ~selected, 0,
         jnp.where(~found, 1,
                   jnp.where(found_visited, jnp.where(out_exists | in_exists, 0, 2),
                             jnp.where(out_exists, 0, 1))),
     ).astype(jnp.int32)
+    return _Needs(found, found_slot, found_visited, selected & ~found, edges)
 
-    # Greedy in rank order: admit a candidate when its node (if new) and its edges still fit,
-    # so a known viewpoint needing only an edge is not refused behind a node that did not fit.
+
+def _admit(graph: PlannerGraph, ranked: _Ranked, needs: _Needs) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Greedy in rank order: a candidate is admitted when its node (if new) and its edges still
+    fit, so a known viewpoint needing only an edge is not refused behind a node that did not fit.
+
+    Returns:
+      admitted [D] bool; node_ordinal, edge_ordinal [D] int32 (how many free node / edge slots the
+      candidates before it took); dropped [] int32 nodes + edges that did not fit.
+    """
     def admit(room, need):
         nodes_left, edges_left = room
         wants_node, wants_edges, wanted = need
@@ -406,22 +454,31 @@ def expand(
         taken = (jnp.where(ok, wants_node.astype(jnp.int32), 0), jnp.where(ok, wants_edges, 0))
         return (nodes_left - taken[0], edges_left - taken[1]), (ok, node_ordinal, edge_ordinal)
 
-    _, (admitted, node_ordinal, edge_ordinal) = jax.lax.scan(
-        admit, (n - graph.num_nodes, e - graph.num_edges), (need_node, need_edges, selected)
-    )
-    dropped = jnp.sum(jnp.where(selected & ~admitted, need_node.astype(jnp.int32) + need_edges, 0))
+    room = (graph.max_nodes - graph.num_nodes, graph.max_edges - graph.num_edges)
+    _, (admitted, node_ordinal, edge_ordinal) = jax.lax.scan(admit, room, (needs.node, needs.edges, ranked.selected))
+    dropped = jnp.sum(jnp.where(ranked.selected & ~admitted, needs.node.astype(jnp.int32) + needs.edges, 0))
+    return admitted, node_ordinal, edge_ordinal, dropped
 
+
+def _write_candidates(graph: PlannerGraph, ranked: _Ranked, needs: _Needs, admitted: jax.Array,
+                      node_ordinal: jax.Array, edge_ordinal: jax.Array, dropped: jax.Array,
+                      step: jax.Array | int) -> PlannerGraph:
+    """Writes the admitted candidates' nodes and edges into the first free slots (an explicit
+    out-of-range sentinel and `mode="drop"` for everything else) and relaxes the routes."""
+    n, e = graph.max_nodes, graph.max_edges
+    d = ranked.viewpoint.shape[0]
+    current = graph.current
     free_nodes = _first_free(graph.node_mask, d)
     free_edges = _first_free(graph.edge_mask, 2 * d)
     new_slot = free_nodes[jnp.clip(node_ordinal, 0, d - 1)]
-    write_node = admitted & need_node
+    write_node = admitted & needs.node
     node_index = jnp.where(write_node, new_slot, n)  # n: the explicit "no write" sentinel
-    slot = jnp.where(found, found_slot, new_slot)
+    slot = jnp.where(needs.found, needs.found_slot, new_slot)
     first_index = jnp.where(admitted, free_edges[jnp.clip(edge_ordinal, 0, 2 * d - 1)], e)
     second_index = jnp.where(
-        admitted & (need_edges == 2), free_edges[jnp.clip(edge_ordinal + 1, 0, 2 * d - 1)], e
+        admitted & (needs.edges == 2), free_edges[jnp.clip(edge_ordinal + 1, 0, 2 * d - 1)], e
     )
-    first_type = jnp.where(found_visited, EdgeType.FORWARD, EdgeType.FRONTIER).astype(jnp.int32)
+    first_type = jnp.where(needs.found_visited, EdgeType.FORWARD, EdgeType.FRONTIER).astype(jnp.int32)
 
     def put(array, first_value, second_value):
         array = array.at[first_index].set(first_value, mode="drop")
@@ -436,22 +493,20 @@ def expand(
     distance = jnp.where(fresh, NO_ROUTE, graph.route_distance)
     distance = jnp.where(jnp.eye(n, dtype=bool) & new_nodes[:, None], 0.0, distance)
     next_slot = jnp.where(fresh, slots[:, None], graph.route_next)
-
     distance, next_slot = _insert_route_star(
-        distance, next_slot, node_mask, visited, current, slot, length, admitted
+        distance, next_slot, node_mask, visited, current, slot, ranked.length, admitted
     )
-
     return graph.replace(
-        viewpoint=graph.viewpoint.at[node_index].set(viewpoint, mode="drop"),
+        viewpoint=graph.viewpoint.at[node_index].set(ranked.viewpoint, mode="drop"),
         node_mask=node_mask,
         visited=visited,
-        node_embedding=graph.node_embedding.at[node_index].set(embedding, mode="drop"),
+        node_embedding=graph.node_embedding.at[node_index].set(ranked.embedding, mode="drop"),
         step_added=graph.step_added.at[node_index].set(step, mode="drop"),
         edge_src=put(graph.edge_src, current, slot),
         edge_dst=put(graph.edge_dst, slot, current),
         edge_type=put(graph.edge_type, first_type, jnp.int32(EdgeType.BACKWARD)),
-        edge_feature=put(graph.edge_feature, feature, feature),
-        edge_length=put(graph.edge_length, length, length),
+        edge_feature=put(graph.edge_feature, ranked.feature, ranked.feature),
+        edge_length=put(graph.edge_length, ranked.length, ranked.length),
         edge_mask=put(graph.edge_mask, True, True),
         route_distance=distance,
         route_next=next_slot,

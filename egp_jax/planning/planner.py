@@ -89,11 +89,13 @@ class PlannerOutput:
     logits: jax.Array  # [N] float32 policy logits, LARGE_NEGATIVE on invalid actions
     action_mask: jax.Array  # [N] bool valid actions: frontier nodes + the current node (STOP)
     pooling: jax.Array  # [C, N, N'] float32 assignment A per channel, 0 on padding (all 0 if full_graph)
+    proxy: "ProxyGraph"  # fields with a leading [C] axis: what each channel's GNN_P plans on (0 if full_graph)
 
 
 @struct.dataclass
 class ProxyGraph:
-    """A pooled graph of N' proxy nodes (F function types)."""
+    """A pooled graph of N' proxy nodes (F function types); a leading [C] axis per channel in
+    `PlannerOutput.proxy`."""
 
     node_embedding: jax.Array  # [N', Dn] Aᵀ V
     connectivity: jax.Array  # [F, N', N'] Aᵀ M_f A
@@ -140,7 +142,8 @@ def pool(assign: jax.Array, node_embedding: jax.Array, edges: EdgeList) -> Proxy
 
 
 class _Channel(nn.Module):
-    """One planning channel: returns the unpooled refined nodes [N, Dn] and A [N, N']."""
+    """One planning channel: returns the unpooled refined nodes [N, Dn], A [N, N'] and the proxy
+    graph GNN_P planned on."""
 
     config: PlannerConfig
     node_dim: int
@@ -151,8 +154,11 @@ class _Channel(nn.Module):
         layer = dict(dtype=cfg.dtype, param_dtype=cfg.param_dtype)
         planner = GNN(cfg.plan_dim, self.node_dim, cfg.plan_steps, name="plan", **layer)
         if cfg.full_graph:
+            p, f = cfg.num_proxies, edges.num_types
+            nothing = ProxyGraph(node_embedding=jnp.zeros((p, nodes.shape[-1])), connectivity=jnp.zeros((f, p, p)),
+                                 edge_feature=jnp.zeros((p, p, edges.feature.shape[-1])))
             zeros = jnp.zeros((nodes.shape[0], cfg.num_proxies), jnp.float32)
-            return planner(nodes, node_mask, edges, context).astype(jnp.float32), zeros
+            return planner(nodes, node_mask, edges, context).astype(jnp.float32), zeros, nothing
         # Softmax over nodes is invariant to a per-proxy shift, so GNN_L's output bias would be
         # dead weight there (and would never receive a gradient).
         pool_logits = GNN(
@@ -167,15 +173,15 @@ class _Channel(nn.Module):
             fully_connected_edges(proxy.connectivity, proxy.edge_feature),
             context,
         ).astype(jnp.float32)
-        return jnp.einsum("pd,np->nd", refined, assign), assign
+        return jnp.einsum("pd,np->nd", refined, assign), assign, proxy
 
 
 class EGPPlanner(nn.Module):
     """The Evolving Graphical Planner's planning core, for one graph (vmap for a batch).
 
     Input contract:
-      * `graph`: a PlannerGraph (egp_jax.planning.graph) with N node slots and E edge slots. The planner
-        reads `node_embedding` [N, Dn], `node_mask`, `visited`, `current` and the edge list
+      * `graph`: a PlannerGraph (egp_jax.planning.graph) with N node slots and E edge slots.
+        The planner reads `node_embedding` [N, Dn], `node_mask`, `visited`, `current` and the edge list
         (`edge_src`, `edge_dst`, `edge_type`, `edge_feature` [E, De], `edge_mask`); route
         tables are ignored. Padded node and edge slots (mask False) may hold anything, even NaN:
         they are zeroed before use and never reach real slots. An edge whose endpoints are not
@@ -185,8 +191,9 @@ class EGPPlanner(nn.Module):
 
     Output (PlannerOutput): refined node embeddings [N, Dn], logits [N] over the valid actions
     (frontier nodes and the current node, meaning STOP; LARGE_NEGATIVE elsewhere, finite so a
-    masked log-softmax or cross-entropy stays finite), the action mask and the pooling matrices
-    [C, N, N'].
+    masked log-softmax or cross-entropy stays finite), the action mask, the pooling matrices
+    [C, N, N'] and the pooled proxy graphs (`ProxyGraph`, leading [C]: Aᵀ V, Aᵀ M A, Aᵀ E A),
+    what each channel's GNN_P plans on. `assignment` and `pool` compute the last two alone.
 
     Batching: `jax.vmap(lambda g, r: planner.apply(params, g, r))` or
     `nn.vmap(EGPPlanner, variable_axes={"params": None}, split_rngs={"params": False})`; both
@@ -218,7 +225,7 @@ class EGPPlanner(nn.Module):
             out_axes=0,
             axis_size=cfg.num_channels,
         )(cfg, node_dim, name="channels")
-        unpooled, pooling = channels(nodes, graph.node_mask, edges, context)  # [C, N, Dn], [C, N, N']
+        unpooled, pooling, proxy = channels(nodes, graph.node_mask, edges, context)  # [C, N, Dn], [C, N, N']
         refined = jnp.sum(unpooled, axis=0)
         if cfg.residual:
             refined = refined + nodes
@@ -233,4 +240,5 @@ class EGPPlanner(nn.Module):
             logits=jnp.where(action_mask, logits, LARGE_NEGATIVE).astype(jnp.float32),
             action_mask=action_mask,
             pooling=pooling.astype(jnp.float32),
+            proxy=jax.tree.map(lambda x: x.astype(jnp.float32), proxy),
         )

@@ -32,6 +32,7 @@ from egp_jax.training import parallel
 from egp_jax.training.runs import CONFIG_FILE, CURVES_FILE, METRICS_FILE, eval_key, read_events, read_run_config
 from egp_jax.training.state import (
     StepMetrics,
+    TrainState,
     batch_indices,
     effective_config,
     fresh_train_state,
@@ -173,6 +174,23 @@ def train(
       DataError: see `prepare_dataset`.
     """
     run_dir = pathlib.Path(run_dir if run_dir is not None else pathlib.Path("runs") / cfg.name)
+    cfg, dataset = _open_run(cfg, run_dir, resume, generate_data, progress)
+    mesh = parallel.make_mesh(cfg.devices)
+    parallel.check_batch_size(cfg.batch_size, mesh)
+    parallel.check_batch_size(cfg.eval_batch_size, mesh, "eval_batch_size")
+    ckpts = checkpoint_lib.RunCheckpoints(run_dir, cfg.max_checkpoints)
+    train_state, start, best = _restore_or_init(cfg, dataset, run_dir, ckpts, mesh, resume)
+    hooks = _Hooks(cfg, dataset, run_dir, ckpts, mesh, make_agent(cfg), best, start, progress)
+    try:
+        train_state = _step_loop(cfg, dataset, mesh, train_state, start, hooks)
+    finally:
+        hooks.close()
+    return _finish(cfg, dataset, run_dir, mesh, train_state, start, hooks)
+
+
+def _open_run(cfg: Config, run_dir: pathlib.Path, resume: bool, generate_data: bool,
+              progress: bool) -> tuple[Config, Dataset]:
+    """Checks the run folder against `cfg`, loads the data and writes the effective config."""
     if checkpoint_lib.has_checkpoints(run_dir) and not resume:
         raise ValueError(f"{run_dir} already holds checkpoints: pass --resume to continue it, or choose another --run")
     dataset = prepare_dataset(cfg, generate_data=generate_data, progress=progress)
@@ -185,21 +203,16 @@ def train(
             raise ValueError(f"{config_path}: cannot resume with a different config; changed fields: {changed}")
     run_dir.mkdir(parents=True, exist_ok=True)
     config_path.write_text(config_lib.to_json(cfg))
+    return cfg, dataset
 
-    mesh = parallel.make_mesh(cfg.devices)
-    parallel.check_batch_size(cfg.batch_size, mesh)
-    parallel.check_batch_size(cfg.eval_batch_size, mesh, "eval_batch_size")
-    train_set: EpisodeSet = dataset.splits[cfg.data.train_split]
-    num_train = len(train_set) if cfg.data.max_train_episodes is None else min(len(train_set), cfg.data.max_train_episodes)
-    agent = make_agent(cfg)
+
+def _restore_or_init(cfg: Config, dataset: Dataset, run_dir: pathlib.Path, ckpts: checkpoint_lib.RunCheckpoints,
+                     mesh: jax.sharding.Mesh, resume: bool) -> tuple[TrainState, int, dict]:
+    """The train state to start from (the newest intact checkpoint when resuming), its step and
+    the best evaluation so far; the metrics log is cut back to that step (events after it belong
+    to the lost part of the run, which is replayed)."""
     train_state = fresh_train_state(cfg, dataset, mesh)
-    sim_params = parallel.replicate(dataset.sim_params, mesh)
-    key = eval_key(cfg)
-    score_split = _best_score_split(cfg)
-
-    events_path = run_dir / METRICS_FILE
-    ckpts = checkpoint_lib.RunCheckpoints(run_dir, cfg.max_checkpoints)
-    best = {"step": None, "score": -math.inf, "split": score_split}
+    best = {"step": None, "score": -math.inf, "split": _best_score_split(cfg)}
     start = 0
     if resume:
         restored = ckpts.latest.restore_newest(train_state)
@@ -210,79 +223,115 @@ def train(
         for step in reversed(ckpts.best.steps()):
             problem, info = checkpoint_lib.verify(ckpts.best.step_dir(step))
             if problem is None and step <= start:
-                best = {"step": step, "score": float(info["score"]), "split": score_split}
+                best = {"step": step, "score": float(info["score"]), "split": best["split"]}
                 break
-    # The log replays from the restored step: events after it belong to the lost part of the run.
+    events_path = run_dir / METRICS_FILE
     kept = [e for e in read_events(events_path) if e["step"] <= start]
     events_path.write_text("".join(json.dumps(e, sort_keys=True) + "\n" for e in kept))
+    return train_state, start, best
 
-    step_fn = make_train_step(agent, cfg.rollout, cfg.optim, mesh)
-    postfix: dict[str, str] = {}  # loss, episodes/s, and the latest SR / SPL on the score split
-    bar = tqdm.tqdm(total=cfg.num_iterations, initial=start, desc=f"train {cfg.name}", disable=not progress,
-                    dynamic_ncols=True)
-    t0 = time.perf_counter()
-    window = _Window()
-    compile_s = None
-    last_results: dict[str, evaluate.SplitResult] | None = None
 
-    def log(event: dict) -> None:
-        with events_path.open("a") as f:
+def _step_loop(cfg: Config, dataset: Dataset, mesh: jax.sharding.Mesh, train_state: TrainState, start: int,
+               hooks: "_Hooks") -> TrainState:
+    """The jitted steps from `start` to `cfg.num_iterations`, each followed by the hooks."""
+    train_set: EpisodeSet = dataset.splits[cfg.data.train_split]
+    num_train = len(train_set) if cfg.data.max_train_episodes is None else min(
+        len(train_set), cfg.data.max_train_episodes)
+    sim_params = parallel.replicate(dataset.sim_params, mesh)
+    step_fn = make_train_step(hooks.agent, cfg.rollout, cfg.optim, mesh)
+    for step in range(start, cfg.num_iterations):
+        batch = parallel.shard_batch(train_set.batch(batch_indices(cfg.seed, step, num_train, cfg.batch_size)), mesh)
+        train_state, metrics = step_fn(train_state, sim_params, batch)
+        hooks.after_step(step + 1, train_state, metrics)
+    return train_state
+
+
+class _Hooks:
+    """What runs between steps: compile timing, log windows, evaluations and the best checkpoint,
+    the latest checkpoints, the progress bar."""
+
+    def __init__(self, cfg: Config, dataset: Dataset, run_dir: pathlib.Path, ckpts: checkpoint_lib.RunCheckpoints,
+                 mesh: jax.sharding.Mesh, agent, best: dict, start: int, progress: bool):
+        self.cfg, self.dataset, self.ckpts, self.mesh, self.agent, self.best = cfg, dataset, ckpts, mesh, agent, best
+        self.events_path = run_dir / METRICS_FILE
+        self.key = eval_key(cfg)
+        self.bar = tqdm.tqdm(total=cfg.num_iterations, initial=start, desc=f"train {cfg.name}", disable=not progress,
+                             dynamic_ncols=True)
+        self.postfix: dict[str, str] = {}  # loss, episodes/s, and the latest SR / SPL on the score split
+        self.t0 = time.perf_counter()
+        self.window = _Window()
+        self.compile_s: float | None = None
+        self.last_results: dict[str, evaluate.SplitResult] | None = None
+
+    def log(self, event: dict) -> None:
+        with self.events_path.open("a") as f:
             f.write(json.dumps(event, sort_keys=True) + "\n")
 
-    try:
-        for step in range(start, cfg.num_iterations):
-            idx = batch_indices(cfg.seed, step, num_train, cfg.batch_size)
-            batch = parallel.shard_batch(train_set.batch(idx), mesh)
-            train_state, metrics = step_fn(train_state, sim_params, batch)
-            window.metrics.append(metrics)
-            done = step + 1
-            if compile_s is None:
-                jax.block_until_ready(metrics)
-                compile_s = time.perf_counter() - window.start
-                window.start, window.untimed = time.perf_counter(), len(window.metrics)  # throughput excludes the compile
-                log({"event": "compile", "step": done, "time": time.time(), "compile_s": compile_s})
-            bar.update(1)
-            if window.metrics and (done % cfg.log_every == 0 or done == cfg.num_iterations):
-                summary = window.summary(cfg.batch_size)
-                log({"event": "train", "step": done, "time": time.time(), "elapsed_s": time.perf_counter() - t0, **summary})
-                postfix.update(loss=f"{summary['loss']:.3f}", eps=f"{summary['episodes_per_s']:.1f}")
-                bar.set_postfix(postfix)
-                window = _Window()
-            if done % cfg.eval_every == 0 or done == cfg.num_iterations:
-                since = time.perf_counter()
-                last_results = _evaluate(agent, cfg, train_state, dataset, mesh, key)
-                log(_eval_event(done, time.perf_counter() - t0, last_results))
-                s = last_results[score_split].summary
-                postfix.update(SR=f"{100 * s['success_rate']:.1f}", SPL=f"{100 * s['spl']:.1f}")
-                bar.set_postfix(postfix)
-                if s["spl"] > best["score"]:
-                    ckpts.best.save(done, train_state, {"score": s["spl"], "split": score_split, "time": time.time()})
-                    best = {"step": done, "score": s["spl"], "split": score_split}
-                window.exclude(since)  # evaluation time is not training throughput
-            if done % cfg.checkpoint_every == 0 or done == cfg.num_iterations:
-                since = time.perf_counter()
-                ckpts.latest.save(done, train_state, {"time": time.time()})
-                window.exclude(since)
-    finally:
-        bar.close()
-        ckpts.close()
-    train_seconds = time.perf_counter() - t0
+    def after_step(self, done: int, train_state: TrainState, metrics: StepMetrics) -> None:
+        cfg, window = self.cfg, self.window
+        window.metrics.append(metrics)
+        if self.compile_s is None:
+            jax.block_until_ready(metrics)
+            self.compile_s = time.perf_counter() - window.start
+            window.start, window.untimed = time.perf_counter(), len(window.metrics)  # throughput excludes the compile
+            self.log({"event": "compile", "step": done, "time": time.time(), "compile_s": self.compile_s})
+        self.bar.update(1)
+        last = done == cfg.num_iterations
+        if window.metrics and (done % cfg.log_every == 0 or last):
+            self.end_window(done)
+        if done % cfg.eval_every == 0 or last:
+            self.evaluate(done, train_state)
+        if done % cfg.checkpoint_every == 0 or last:
+            since = time.perf_counter()
+            self.ckpts.latest.save(done, train_state, {"time": time.time()})
+            self.window.exclude(since)
 
+    def end_window(self, done: int) -> None:
+        summary = self.window.summary(self.cfg.batch_size)
+        self.log({"event": "train", "step": done, "time": time.time(), "elapsed_s": time.perf_counter() - self.t0,
+                  **summary})
+        self.postfix.update(loss=f"{summary['loss']:.3f}", eps=f"{summary['episodes_per_s']:.1f}")
+        self.bar.set_postfix(self.postfix)
+        self.window = _Window()
+
+    def evaluate(self, done: int, train_state: TrainState) -> None:
+        """Evaluates the validation splits; a new best score-split SPL saves the best checkpoint."""
+        since = time.perf_counter()
+        self.last_results = _evaluate(self.agent, self.cfg, train_state, self.dataset, self.mesh, self.key)
+        self.log(_eval_event(done, time.perf_counter() - self.t0, self.last_results))
+        split = self.best["split"]
+        s = self.last_results[split].summary
+        self.postfix.update(SR=f"{100 * s['success_rate']:.1f}", SPL=f"{100 * s['spl']:.1f}")
+        self.bar.set_postfix(self.postfix)
+        if s["spl"] > self.best["score"]:
+            self.ckpts.best.save(done, train_state, {"score": s["spl"], "split": split, "time": time.time()})
+            self.best = {"step": done, "score": s["spl"], "split": split}
+        self.window.exclude(since)  # evaluation time is not training throughput
+
+    def close(self) -> None:
+        self.bar.close()
+        self.ckpts.close()
+
+
+def _finish(cfg: Config, dataset: Dataset, run_dir: pathlib.Path, mesh: jax.sharding.Mesh, train_state: TrainState,
+            start: int, hooks: _Hooks) -> dict:
+    """The final evaluation's files, the random reference, the learning curves and the summary."""
+    train_seconds = time.perf_counter() - hooks.t0
+    last_results = hooks.last_results
     if last_results is None:  # resumed at the end: evaluate what was restored
-        last_results = _evaluate(agent, cfg, train_state, dataset, mesh, key)
-    files = {}
-    for split, result in last_results.items():
-        files[split] = evaluate.write_result(result, run_dir / "eval", "final")
-    reference = _reference_results(cfg, dataset, key)
+        last_results = _evaluate(hooks.agent, cfg, train_state, dataset, mesh, hooks.key)
+    files = {split: evaluate.write_result(result, run_dir / "eval", "final") for split, result in last_results.items()}
+    reference = _reference_results(cfg, dataset, hooks.key)
     from egp_jax import viz  # matplotlib is imported only to draw
 
-    viz.plot_learning_curves(events_path, run_dir / CURVES_FILE)
+    viz.plot_learning_curves(hooks.events_path, run_dir / CURVES_FILE)
     final = {split: r.summary for split, r in last_results.items()}
     table = {**final, **{f"random:{k}": v for k, v in reference.items()}}
-    print(f"\n{cfg.name}: step {int(train_state.step)}, best {score_split} SPL {best['score']:.3f} at step {best['step']}")
+    best = hooks.best
+    print(f"\n{cfg.name}: step {int(train_state.step)}, best {best['split']} SPL {best['score']:.3f} "
+          f"at step {best['step']}")
     print(evaluate.format_table(table))
-    steps_run = cfg.num_iterations - start
-    train_events = [e for e in read_events(events_path) if e.get("event") == "train"]
+    train_events = [e for e in read_events(hooks.events_path) if e.get("event") == "train"]
     return {
         "run_dir": str(run_dir),
         "step": int(train_state.step),
@@ -290,9 +339,9 @@ def train(
         "best": best,
         "reference_random": reference,
         "seconds_per_step": float(np.mean([e["s_per_step"] for e in train_events])) if train_events else None,
-        "compile_seconds": compile_s,
+        "compile_seconds": hooks.compile_s,
         "train_seconds": train_seconds,
-        "steps_run": steps_run,
+        "steps_run": cfg.num_iterations - start,
         "files": files,
         "train_state": train_state,
     }
