@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import fcntl
 import hashlib
 import json
 import math
@@ -293,18 +294,37 @@ def _finite(tree: Any) -> Any:
 
 class Records:
     """A table's records: `{"table", "version", "seeds": {"<row>/seed<s>": record}, "step_seconds", ...}`,
-    kept identical in every file of `paths` (each written atomically)."""
+    kept identical in every file of `paths` (each written atomically).
+
+    Several runner processes may work on one table (`--only` one row each): every write takes
+    a lock, re-reads the first file and merges, so that no process drops another's records.
+    """
 
     def __init__(self, table: Table, paths: list[pathlib.Path]):
         self.table, self.paths = table, paths
         self.data: dict[str, Any] = {"table": table.name, "version": RECORD_VERSION, "seeds": {}}
-        for path in paths:  # the first file that exists wins; the committed record comes first
+        self._merge(self._read())
+
+    def _read(self) -> dict | None:
+        for path in self.paths:  # the first file that exists wins; the committed record comes first
             if path.is_file():
                 loaded = json.loads(path.read_text())
-                if loaded.get("table") != table.name:
-                    raise ValueError(f"{path}: holds table {loaded.get('table')!r}, not {table.name!r}")
-                self.data = loaded
-                break
+                if loaded.get("table") != self.table.name:
+                    raise ValueError(f"{path}: holds table {loaded.get('table')!r}, not {self.table.name!r}")
+                return loaded
+        return None
+
+    def _merge(self, loaded: dict | None) -> None:
+        """Takes every seed record of `loaded` that is not here or finished later than ours."""
+        if loaded is None:
+            return
+        for key, rec in loaded.get("seeds", {}).items():
+            mine = self.data["seeds"].get(key)
+            if mine is None or rec.get("finished", "") > mine.get("finished", ""):
+                self.data["seeds"][key] = rec
+        for key, value in loaded.items():
+            if key not in ("seeds", "summary") and key not in self.data:
+                self.data[key] = value
 
     def get(self, row: Row, seed: int, fp: str | None) -> dict | None:
         rec = self.data["seeds"].get(f"{row.name}/seed{seed}")
@@ -317,12 +337,16 @@ class Records:
         self.save()
 
     def save(self) -> None:
-        text = json.dumps(_finite(self.data), indent=1, sort_keys=True, allow_nan=False) + "\n"
-        for path in self.paths:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".json.tmp")
-            tmp.write_text(text)
-            tmp.replace(path)
+        self.paths[-1].parent.mkdir(parents=True, exist_ok=True)
+        with open(self.paths[-1].with_suffix(".lock"), "w") as lock:  # beside the run folders, not committed
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            self._merge(self._read())
+            text = json.dumps(_finite(self.data), indent=1, sort_keys=True, allow_nan=False) + "\n"
+            for path in self.paths:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_suffix(".json.tmp")
+                tmp.write_text(text)
+                tmp.replace(path)
 
 
 # ---------------------------------------------------------------------------------------------

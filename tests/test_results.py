@@ -165,3 +165,15 @@ def test_the_main_tables_fingerprints_are_stable():
     table = results.get_table("main")
     assert [results.fingerprint(results.row_config(table, table.row(name), 0)) for name in ("synth_local", "synth")] == [
         "e2e1e6c42ff59c31", "95a2c9154a910fe2"]
+
+
+def test_records_of_two_processes_merge(tmp_path):
+    """Two runners on one table (`--only` a row each) never drop each other's records."""
+    table = results.get_table("tiny")
+    paths = [tmp_path / "docs" / "results.json", tmp_path / "runs" / "results.json"]
+    first, second = results.Records(table, paths), results.Records(table, paths)
+    first.put(table.row("random"), 0, {"row": "random", "finished": "2026-01-01T00:00:00"})
+    second.put(table.row("tiny"), 0, {"row": "tiny", "finished": "2026-01-01T00:00:01"})
+    first.put(table.row("random"), 1, {"row": "random", "finished": "2026-01-01T00:00:02"})
+    for path in paths:
+        assert set(json.loads(path.read_text())["seeds"]) == {"random/seed0", "random/seed1", "tiny/seed0"}
