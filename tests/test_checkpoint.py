@@ -10,7 +10,7 @@ import pytest
 from egp_jax.config import OptimConfig
 from egp_jax.training import checkpoint
 from egp_jax.training.checkpoint import CheckpointStore, CheckpointWarning
-from egp_jax.training.train import TrainState, make_optimizer
+from egp_jax.training.state import TrainState, make_optimizer
 
 
 def _state(seed: int) -> TrainState:
