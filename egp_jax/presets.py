@@ -11,9 +11,11 @@
 * `r4r`: as `r2r` with 20 decisions on the R4R files.
 * `r2r_cpu`, `r4r_cpu` (and their `_local` baselines): the synth widths on the real graphs and
   instructions without image features, sized for the 2-core CPU (the real-data result tables).
-* ablations of the synth preset: `synth_local` (the base agent alone), `synth_mp0` (no message
-  passing), `synth_channels1`, `synth_graphdim_x3`, `synth_topk4`, `synth_sup_shortest`,
-  `synth_sup_furthest`, `synth_full_graph`, `synth_no_route_updates`, `synth_no_vision`.
+* ablations of the synth preset (and of `r2r`): `synth_local` (the base agent alone),
+  `synth_mp0` (no message passing), `synth_mp0_channels1`, `synth_channels1`,
+  `synth_graphdim_x3`, `synth_topk3` / `4` / `5` / `10`, `synth_sup_shortest`,
+  `synth_sup_furthest`, `synth_full_graph`, `synth_pool_proxies` (pooling softmax over proxies),
+  `synth_no_route_updates`, `synth_no_vision`.
 """
 from __future__ import annotations
 
@@ -23,7 +25,7 @@ from egp_jax.agent.networks import AgentConfig, PolicyKind
 from egp_jax.agent.rollout import RolloutConfig
 from egp_jax.agent.supervision import Supervision
 from egp_jax.config import Config, DataConfig, OptimConfig
-from egp_jax.planning.planner import PlannerConfig
+from egp_jax.planning.planner import PlannerConfig, PoolNorm
 
 R2R_AGENT = AgentConfig(
     embed_dim=256, hidden_dim=512, visual_dim=512, node_dim=256,
@@ -125,10 +127,14 @@ def _ablations(base: Config) -> dict[str, Config]:
     return {
         f"{n}_local": replace(base, name=f"{n}_local", agent=replace(base.agent, policy=PolicyKind.LOCAL)),
         f"{n}_mp0": replace(_planner(base, pool_steps=0, plan_steps=0), name=f"{n}_mp0"),
+        f"{n}_mp0_channels1": replace(_planner(base, pool_steps=0, plan_steps=0, num_channels=1),
+                                      name=f"{n}_mp0_channels1"),
         f"{n}_channels1": replace(_planner(base, num_channels=1), name=f"{n}_channels1"),
+        f"{n}_pool_proxies": replace(_planner(base, pool_norm=PoolNorm.PROXIES), name=f"{n}_pool_proxies"),
         f"{n}_graphdim_x3": replace(_planner(base, plan_dim=3 * p.plan_dim), name=f"{n}_graphdim_x3"),
         f"{n}_full_graph": replace(_planner(base, full_graph=True), name=f"{n}_full_graph"),
-        f"{n}_topk4": replace(base, name=f"{n}_topk4", rollout=replace(base.rollout, top_k=4)),
+        **{f"{n}_topk{k}": replace(base, name=f"{n}_topk{k}", rollout=replace(base.rollout, top_k=k))
+           for k in (3, 4, 5, 10)},
         f"{n}_sup_shortest": replace(
             base, name=f"{n}_sup_shortest", rollout=replace(base.rollout, supervision=Supervision.SHORTEST)
         ),

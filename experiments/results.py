@@ -84,6 +84,8 @@ class Row:
     reference: str | None = None  # "random", ...
     seeds: int = 3
     budget: Budget | None = None
+    table: str | None = None  # a row of that table, trained and recorded there, shown here too
+    paper: str = ""  # the paper's number for this row, shown beside it
 
     @property
     def trained(self) -> bool:
@@ -178,6 +180,38 @@ TABLES: dict[str, Table] = {
                    "here is a copy of the train file): a check that the feature path carries information, not a "
                    "generalisation result"),
         prepare=lambda data_dir: prepare_real_features(pathlib.Path(data_dir or "data/real_features")),
+    ),
+    "ablations": Table(
+        name="ablations",
+        title="The paper's Table 3 on the embedded benchmark, and what it does not test",
+        rows=(
+            Row("synth_local", "local baseline", config="synth_local", table="main", paper="SR 43 (Table 1)"),
+            Row("synth_topk3", "EGP, top-K 3", config="synth_topk3", seeds=2, budget=Budget(3000, 9000), paper="SR 47"),
+            Row("synth_topk5", "EGP, top-K 5", config="synth_topk5", seeds=2, budget=Budget(3000, 9000), paper="SR 49"),
+            Row("synth_topk10", "EGP, top-K 10", config="synth_topk10", seeds=2, budget=Budget(3000, 9000),
+                paper="SR 50"),
+            Row("synth", "EGP (default: top-K 16, 2 steps, 2 channels, nDTW supervision)", config="synth",
+                table="main", paper="SR 52"),
+            Row("synth_mp0_channels1", "EGP, no message passing, 1 channel", config="synth_mp0_channels1", seeds=2,
+                budget=Budget(3000, 9000), paper="SR 42"),
+            Row("synth_channels1", "EGP, 2 message-passing steps, 1 channel", config="synth_channels1", seeds=2,
+                budget=Budget(3000, 9000), paper="SR 50 (3 steps)"),
+            Row("synth_graphdim_x3", "EGP, planner dimension x3", config="synth_graphdim_x3", seeds=2,
+                budget=Budget(3000, 9000), paper="SR 49"),
+            Row("synth_sup_shortest", "EGP, shortest-path supervision", config="synth_sup_shortest", seeds=2,
+                budget=Budget(3000, 9000), paper="SR 46"),
+            Row("synth_sup_furthest", "EGP, graph-augmented supervision (furthest along the reference)",
+                config="synth_sup_furthest", seeds=2, budget=Budget(3000, 9000)),
+            Row("synth_no_route_updates", "EGP, no decoder updates along a jump's route",
+                config="synth_no_route_updates", seeds=2, budget=Budget(3000, 9000)),
+            Row("synth_pool_proxies", "EGP, pooling softmax over proxies (DiffPool)", config="synth_pool_proxies",
+                seeds=2, budget=Budget(3000, 9000)),
+            Row("synth_full_graph", "EGP, planning on the full graph (no proxies)", config="synth_full_graph",
+                seeds=2, budget=Budget(3000, 9000)),
+        ),
+        baseline="synth",
+        data_note=("the embedded benchmark, `data/synth` (seed 0, size default); the local baseline and the default "
+                   "EGP rows are the main table's runs; the paper's numbers are its R2R val_unseen SR"),
     ),
     # The runner's own test table (tests/test_results.py): two rows, one seed, a few steps.
     "tiny": Table(
@@ -505,18 +539,18 @@ def run_reference_seed(table: Table, row: Row, seed: int, data_dir: str | None) 
 # Step times, side by side
 
 
-def measure_step_times(table: Table, rows: list[Row], out_dir: pathlib.Path, data_dir: str | None,
+def measure_step_times(rows: list[tuple[Table, Row, pathlib.Path]], data_dir: str | None,
                        steps: int = 8, rounds: int = 3) -> dict:
-    """Median seconds per train step of each trained row, measured in one process, the rows
-    alternating (`rounds` x `steps` steps each, after a compile and a warm-up step), with the
-    parameters of the row's seed-0 run where it has a checkpoint (a trained agent's routes,
-    which set the route-update rounds, differ from an untrained one's)."""
+    """Median seconds per train step of each trained row (its table, the row, its seed-0 run
+    folder), measured in one process, the rows alternating (`rounds` x `steps` steps each, after
+    a compile and a warm-up step), with the parameters of the row's seed-0 run where it has a
+    checkpoint (a trained agent's routes, which set the route-update rounds, differ from an
+    untrained one's)."""
     import jax
 
     setups = {}
-    for row in rows:
+    for table, row, run_dir in rows:
         cfg = row_config(table, row, 0, data_dir)
-        run_dir = out_dir / row.name / "seed0"
         try:
             loaded = runs.load_run(run_dir, [cfg.data.train_split], checkpoint="latest")
             cfg, dataset, state, mesh = loaded.config, loaded.dataset, loaded.train_state, loaded.mesh
@@ -654,7 +688,8 @@ def format_report(table: Table, records: Records, summary: dict) -> str:
         t = r.get("step_seconds")
         time_s = f", {r['best_step'][0] * t / 60:.1f} min to the best at {t:.3f} s/step" if t else ""
         conv_flags = "all converged" if all(r["converged"]) else f"converged: {r['converged']}"
-        return (f"{_seeds(len(r['seeds']))}; best at step {r['best_step'][0]:.0f} ± {r['best_step'][1]:.0f} of "
+        paper = f"; paper: {table.row(name).paper}" if table.row(name).paper else ""
+        return (f"{_seeds(len(r['seeds']))}{paper}; best at step {r['best_step'][0]:.0f} ± {r['best_step'][1]:.0f} of "
                 f"{r['iterations']}{time_s}; {conv_flags}")
 
     block(f"At convergence (each seed's best checkpoint by {table.score_split} SPL)", conv, conv_extra)
@@ -819,24 +854,39 @@ def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, o
         table.prepare(data_dir or table.data_dir)
     dirs = [out_dir] + ([record / table.name] if record is not None else [])
     records = Records(table, [d / "results.json" for d in reversed(dirs)])
-    if not report_only:
-        for row in table.rows:
-            if only and row.name not in only:
-                continue
-            for seed in range(row.seeds):
-                if records.get(row, seed, row_fingerprint(table, row, seed, data_dir)) is not None:
-                    print(f"[{table.name}] {row.name} seed {seed}: recorded, skipped", file=sys.stderr)
-                    continue
-                print(f"[{table.name}] {row.name} seed {seed}: running", file=sys.stderr)
-                rec = (run_trained_seed(table, row, seed, out_dir, data_dir, progress) if row.trained
-                       else run_reference_seed(table, row, seed, data_dir))
-                records.put(row, seed, rec)
+    owners: dict[str, Records] = {table.name: records}
+
+    def owner_of(row: Row) -> tuple[Table, Row, Records]:
+        """The table a row is trained and recorded in (its own, or `row.table`)."""
+        if row.table is None:
+            return table, row, records
+        owner = get_table(row.table)
+        if owner.name not in owners:
+            owners[owner.name] = Records(owner, [d.parent / owner.name / "results.json" for d in reversed(dirs)])
+        return owner, owner.row(row.name), owners[owner.name]
+
+    for row in table.rows:
+        owner, owned, owner_records = owner_of(row)
+        for seed in range(row.seeds):
+            fp = row_fingerprint(owner, owned, seed, data_dir)
+            rec = owner_records.get(owned, seed, fp)
+            if rec is None and not report_only and not (only and row.name not in only):
+                where = owner.name if owner is not table else table.name
+                print(f"[{where}] {row.name} seed {seed}: running", file=sys.stderr)
+                rec = (run_trained_seed(owner, owned, seed, out / owner.name, data_dir, progress) if row.trained
+                       else run_reference_seed(owner, owned, seed, data_dir))
+                owner_records.put(owned, seed, rec)
+            elif rec is not None and owner is table:
+                print(f"[{table.name}] {row.name} seed {seed}: recorded, skipped", file=sys.stderr)
+            if rec is not None and owner is not table and records.get(row, seed, fp) != rec:
+                records.put(row, seed, rec)  # a copy, so that this table's records stand alone
     trained = [r for r in table.rows if r.trained]
-    complete = all(records.get(r, s, row_fingerprint(table, r, s, data_dir)) is not None
+    complete = all(owner_of(r)[2].get(owner_of(r)[1], s, row_fingerprint(*owner_of(r)[:2], s, data_dir)) is not None
                    for r in trained for s in range(r.seeds))
     if trained and (measure == "always" or (measure == "auto" and complete and "step_seconds" not in records.data)):
         print(f"[{table.name}] measuring step times side by side", file=sys.stderr)
-        records.data["step_seconds"] = measure_step_times(table, trained, out_dir, data_dir)
+        runs_of = [(owner_of(r)[0], owner_of(r)[1], out / owner_of(r)[0].name / r.name / "seed0") for r in trained]
+        records.data["step_seconds"] = measure_step_times(runs_of, data_dir)
         records.save()
     summary = write_report(table, records, dirs)
     print((dirs[-1] / "table.md").read_text())
