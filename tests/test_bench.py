@@ -129,6 +129,10 @@ def test_quick_bench_runs_end_to_end(shared_data, tmp_path):
     assert parts["op_ms"]["GNN_L"] > 0 and parts["op_ms"]["GNN_P"] > 0  # the profiler found both GNNs
     assert sum(parts["est_ms"].values()) == pytest.approx(1e3 * results["scaling"]["proxy"][0]["median_s"])
     assert results["targets"]
+    assert set(results["presets"]["rows"]) == {"tiny", "tiny_local"} and results["presets"]["egp_over_local"] > 0
+    assert (out / "synth_small" / "manifest.json").is_file()  # the presets' data went with the results
+    work = results["train"]["step"]["real_work"]
+    assert 0 < work["real_node_slots"] < work["active_decisions"] <= 1
     assert len(results["machine"]["load_start"]) == 3 and len(results["machine"]["load_end"]) == 3
 
 

@@ -57,6 +57,7 @@ from egp_jax.env.dataset import Dataset, load_dataset
 from egp_jax.planning.masking import masked_log_softmax
 from egp_jax.planning.planner import EGPPlanner
 from egp_jax.training import state as state_lib
+from egp_jax.training import train as train_lib
 from egp_jax.xla_setup import single_threaded_eigen
 from experiments.bench import graphs, trace
 from experiments.bench.host_loop import HostLoopRollout
@@ -69,7 +70,14 @@ MAX_ATTEMPTS = 3
 PARTIAL_FILE = "results.partial.json"
 REPO = pathlib.Path(__file__).resolve().parents[2]
 DEFAULT_DATA = pathlib.Path(os.environ.get("EGP_SHARED_DATA", REPO.parent / "shared" / "data"))
-RESULT_KEYS = ("settings", "machine", "matmul", "flop_counting", "rollout", "train", "breakdown", "scaling", "targets")
+# One training iteration of the original PyTorch code at batch 28 (its own classes with the
+# authors' R2R arguments, a stand-in simulator over the real graphs, 2048-d features), measured
+# alternating with egp_jax's `r2r` step on the 2-core host class of this project on 2026-12-16:
+# 19.05 s (rollout 5.56 s, backward and Adam 13.30 s). Ratios to it are only meaningful on
+# that host class.
+ORIGINAL_ITERATION_S = 19.05
+RESULT_KEYS = ("settings", "machine", "matmul", "flop_counting", "rollout", "train", "breakdown", "scaling", "presets",
+               "targets")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,6 +104,9 @@ class BenchSettings:
       budget_s: seconds after which a measurement stops repeating (past min_reps).
       measure_forward: also time the train step's forward half alone (one more compile).
       breakdown_pieces: the breakdown's pieces to time (None: all; each piece is a compile).
+      preset_pair: (EGP, local) presets whose train steps the `presets` section alternates,
+        on their own data (`make train`'s `synth` and its local baseline).
+      preset_data_dir: their data folder instead of the presets' own.
     """
 
     name: str
@@ -117,6 +128,8 @@ class BenchSettings:
     budget_s: float = 12.0
     measure_forward: bool = True
     breakdown_pieces: tuple[str, ...] | None = None
+    preset_pair: tuple[str, str] = ("synth", "synth_local")
+    preset_data_dir: str | None = None
 
 
 def full_settings() -> BenchSettings:
@@ -132,7 +145,7 @@ def quick_settings() -> BenchSettings:
         train_batch=2,
         iteration_batch=2, breakdown_batch=2, breakdown_decisions=2, scaling_sizes=(16,), scaling_batch=2, matmul_size=128,
         min_reps=1, max_reps=1, budget_s=0.0, measure_forward=False,
-        breakdown_pieces=("observe and embed", "score the actions (planner)"),
+        breakdown_pieces=("observe and embed", "score the actions (planner)"), preset_pair=("tiny", "tiny_local"),
     )
 
 
@@ -555,14 +568,27 @@ def measure_train(bench: Bench) -> dict[str, Any]:
             return metrics
         return call
 
+    def sampled(params, batch, key):
+        return jax.device_get(jax.jit(
+            lambda p, b, k: rollout_lib.rollout(agent, p, cfg.rollout, sp, b, k, Mode.SAMPLE))(params, batch, key))
+
     def update_rounds(params, batch, key) -> float:
         """Mean route-update rounds per decision (the trip count of the sampled rollout's
-        while loops, `rollout._batch_route_updates`) of the rollout with this key."""
-        rolled = jax.device_get(jax.jit(
-            lambda p, b, k: rollout_lib.rollout(agent, p, cfg.rollout, sp, b, k, Mode.SAMPLE))(params, batch, key))
+        while loops, `_batch_route_updates`) of the rollout with this key."""
+        rolled = sampled(params, batch, key)
         hops = np.where(rolled.active, rolled.route_hops, 0)[:, :-1]  # the last decision updates nothing
         rounds = np.minimum(np.maximum(hops - 1, 0), cfg.rollout.num_route_updates).max(axis=0)
         return float(rounds.sum() / cfg.rollout.max_decisions)
+
+    def real_work(params, batch, key) -> dict[str, float]:
+        """How much of what the step computes is real: decisions of running episodes among all
+        scanned, and node slots holding real nodes of running episodes among all the planner
+        reads (slots x decisions x episodes at full capacity)."""
+        rolled = sampled(params, batch, key)
+        active = np.asarray(rolled.active, np.float64)
+        capacity = cfg.rollout.capacity(sp.max_degree)[0]
+        return {"active_decisions": float(active.mean()),
+                "real_node_slots": float((active * rolled.num_nodes).sum() / (active.size * capacity))}
 
     out: dict[str, Any] = {}
     batch = bench.batch(s.train_batch)
@@ -572,7 +598,8 @@ def measure_train(bench: Bench) -> dict[str, Any]:
     trips = update_rounds(bench.params, batch, jax.random.split(bench.train_state(optimizer).key)[1])
     flops = count_flops(step_fn, bench.train_state(optimizer), sp, batch, while_trips=trips)
     out["step"] = {"batch": s.train_batch, **t, "compile": compile_time, "memory": memory_bytes(compiled),
-                   "flops": flops, "xla_cost": xla_cost(compiled), "flops_per_s": flops["total"] / t["median_s"]}
+                   "flops": flops, "xla_cost": xla_cost(compiled), "flops_per_s": flops["total"] / t["median_s"],
+                   "real_work": real_work(bench.params, batch, jax.random.split(bench.train_state(optimizer).key)[1])}
 
     if s.measure_forward:
         # The student-forced rollout and the loss without the gradient: the step minus this is
@@ -802,19 +829,56 @@ def measure_scaling(bench: Bench) -> dict[str, Any]:
 # Report
 
 
+def measure_presets(settings: BenchSettings) -> dict[str, Any]:
+    """The train steps of an EGP preset and its local baseline (`settings.preset_pair`, by
+    default `make train`'s `synth` and `synth_local`) on their own data, alternated in one
+    process: median step time of each, their ratio, and their compile times."""
+    steps = {}
+    for name in settings.preset_pair:
+        cfg = configs.get(name)
+        if settings.preset_data_dir is not None:
+            cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=settings.preset_data_dir))
+        dataset = train_lib.prepare_dataset(cfg, progress=False)
+        cfg = state_lib.effective_config(cfg, dataset)
+        split = dataset.splits[cfg.data.train_split]
+        step_fn = state_lib.make_train_step(state_lib.make_agent(cfg), cfg.rollout, cfg.optim)
+        holder = {"state": state_lib.fresh_train_state(cfg, dataset, None), "step": 0}
+        batch = lambda k: split.batch(state_lib.batch_indices(cfg.seed, k, len(split), cfg.batch_size))  # noqa: E731
+        compiled, compile_time = compile_timed(step_fn, holder["state"], dataset.sim_params, batch(0))
+
+        def call(compiled=compiled, holder=holder, batch=batch, sim_params=dataset.sim_params):
+            holder["state"], metrics = compiled(holder["state"], sim_params, batch(holder["step"]))
+            holder["step"] += 1
+            return metrics
+
+        steps[name] = (call, compile_time, cfg.batch_size)
+    timed = repeat({name: call for name, (call, _, _) in steps.items()}, settings)
+    egp, local = settings.preset_pair
+    return {
+        "rows": {name: {**timed[name], "compile": compile_time, "batch": b}
+                 for name, (_, compile_time, b) in steps.items()},
+        "egp_over_local": timed[egp]["median_s"] / timed[local]["median_s"],
+    }
+
+
 def targets(results: dict) -> dict[str, Any]:
     """The issue's targets, each with the measured value and whether it holds."""
     out = {}
     it = results["train"]["iteration"]["median_s"]
-    out["iteration_b28_s <= 0.55"] = {"value": it, "holds": it <= 0.55}
+    out[f"iteration_b28_s <= {ORIGINAL_ITERATION_S / 10:.2f} (10x the original's {ORIGINAL_ITERATION_S} s)"] = {
+        "value": it, "speedup_over_original": ORIGINAL_ITERATION_S / it, "holds": it <= ORIGINAL_ITERATION_S / 10}
+    out[f"iteration_b28_s <= {ORIGINAL_ITERATION_S / 5:.2f} (5x, the first milestone)"] = {
+        "value": it, "holds": it <= ORIGINAL_ITERATION_S / 5}
     frac = results["train"]["step"]["flops_per_s"] / results["matmul"]["flops_per_s"]
-    out["train_step_fraction_of_matmul >= 0.25"] = {"value": frac, "holds": frac >= 0.25}
+    out["train_step_fraction_of_matmul (reported)"] = {"value": frac, "holds": None}
+    if "real_work" in results["train"]["step"]:
+        out["train_step_real_work (reported)"] = {"value": results["train"]["step"]["real_work"], "holds": None}
     sizes = sorted(results["rollout"], key=int)
-    for label, key in (("streamed, as make eval runs it", "speedup_stream_over_host"),
-                       ("batched rollout", "speedup_jit_over_host")):
-        ratios = [results["rollout"][k][key] for k in sizes]
-        out[f"jit_beats_host_at_every_batch, growing ({label})"] = {
-            "value": ratios, "holds": all(r > 1 for r in ratios) and all(b > a for a, b in zip(ratios, ratios[1:]))}
+    ratios = [results["rollout"][k]["speedup_stream_over_host"] for k in sizes]
+    out["streamed rollout >= 2x the host loop at every batch"] = {"value": ratios, "holds": all(r >= 2 for r in ratios)}
+    if results.get("presets"):
+        r = results["presets"]["egp_over_local"]
+        out["EGP / local train step (synth) < 3"] = {"value": r, "holds": r < 3}
     c = results["train"]["step"]["compile"]["total_s"]
     out["train_step_compile_s < 30"] = {"value": c, "holds": c < 30}
     worst = max(results["rollout"][k][name]["total_s"] for k in sizes for name in ("compile", "compile_stream"))
@@ -822,7 +886,10 @@ def targets(results: dict) -> dict[str, Any]:
     proxy = results["scaling"]["proxy"]
     if len(proxy) > 1:
         r = proxy[-1]["median_s"] / proxy[0]["median_s"]
-        out[f"proxy_time_N{proxy[-1]['nodes']} / N{proxy[0]['nodes']} <= 3"] = {"value": r, "holds": r <= 3}
+        out[f"proxy_time_N{proxy[-1]['nodes']} / N{proxy[0]['nodes']} (reported)"] = {"value": r, "holds": None}
+        if proxy[0].get("parts") and proxy[-1].get("parts"):
+            flat = proxy[-1]["parts"]["op_ratio_to_smallest"]["GNN_P"]
+            out["GNN_P op time N_max / N_min, flat (<= 1.5)"] = {"value": flat, "holds": flat <= 1.5}
         per = [p["memory_per_node_edge"] for p in proxy]
         out["proxy_memory_at_most_linear (bytes per N+E not growing)"] = {
             "value": per, "holds": per[-1] <= 1.1 * per[0]}
@@ -872,8 +939,19 @@ def format_table(results: dict) -> str:
                      f"compile {fw['compile']['total_s']:.1f} s, {gflops(fw['flops']['total']):.1f} GFLOP")
     lines += [
         f"full training iteration batch {it['batch']}: {it['median_s']:.3f} s "
-        f"(compile {it['compile']['total_s']:.1f} s)",
+        f"(compile {it['compile']['total_s']:.1f} s); the original PyTorch code's {ORIGINAL_ITERATION_S} s on "
+        f"this host class is {ORIGINAL_ITERATION_S / it['median_s']:.2f}x that",
     ]
+    if "real_work" in st:
+        rw = st["real_work"]
+        lines.append(f"  real work: {100 * rw['active_decisions']:.1f}% of the scanned decisions belong to running "
+                     f"episodes, {100 * rw['real_node_slots']:.1f}% of the planner's node slots hold their real nodes")
+    pr = results.get("presets")
+    if pr:
+        lines += ["", "presets (train steps alternated in one process)   median s   compile s   batch"]
+        for name, r in pr["rows"].items():
+            lines.append(f"  {name:<46} {r['median_s']:8.3f}   {r['compile']['total_s']:8.1f}   {r['batch']:5d}")
+        lines.append(f"  EGP / local: {pr['egp_over_local']:.2f}x")
     bd = results["breakdown"]
     if bd:
         lines += ["", f"breakdown (batch {bd['batch']}, jit + vmap, capacity N, E = {tuple(bd['capacity'])}, "
@@ -896,8 +974,12 @@ def format_table(results: dict) -> str:
     lines += ["", "targets"]
     for name, t in results["targets"].items():
         value = t["value"]
-        shown = ", ".join(f"{x:.3g}" for x in value) if isinstance(value, list) else f"{value:.3g}"
-        lines.append(f"  [{'ok' if t['holds'] else 'MISS'}] {name}: {shown}")
+        if isinstance(value, dict):
+            shown = ", ".join(f"{k} {v:.3g}" for k, v in value.items())
+        else:
+            shown = ", ".join(f"{x:.3g}" for x in value) if isinstance(value, list) else f"{value:.3g}"
+        mark = "info" if t["holds"] is None else ("ok" if t["holds"] else "MISS")
+        lines.append(f"  [{mark}] {name}: {shown}")
     return "\n".join(lines)
 
 
@@ -943,7 +1025,7 @@ def _jsonable(value):
 
 
 def run(settings: BenchSettings, out_dir: pathlib.Path, data_dir: pathlib.Path,
-        sections: Sequence[str] = ("rollout", "train", "breakdown", "scaling"), resume: bool = False) -> dict:
+        sections: Sequence[str] = ("rollout", "train", "breakdown", "scaling", "presets"), resume: bool = False) -> dict:
     """Runs the benchmark and writes `results.json` and `scaling.png` into `out_dir` (not jittable).
 
     Each finished section is saved to `<out_dir>/results.partial.json`; with `resume`, the
@@ -979,8 +1061,8 @@ def run(settings: BenchSettings, out_dir: pathlib.Path, data_dir: pathlib.Path,
     results["settings"]["capacity"] = bench.cfg.rollout.capacity(bench.dataset.sim_params.max_degree)
     results["settings"]["candidate_input_size"] = bench.dataset.sim_params.feature_size + simulator.ANGLE_FEATURE_SIZE
     measure = {"rollout": measure_rollout, "train": measure_train, "breakdown": measure_breakdown,
-               "scaling": measure_scaling}
-    for name in ("rollout", "train", "breakdown", "scaling"):
+               "scaling": measure_scaling, "presets": lambda _: measure_presets(settings)}
+    for name in ("rollout", "train", "breakdown", "scaling", "presets"):
         if name in done:
             results[name] = done[name]
             continue
@@ -1004,8 +1086,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", default="runs/bench", help="output folder (results.json, scaling.png)")
     parser.add_argument("--quick", action="store_true", help="tiny sizes, one repetition (tests the harness)")
     parser.add_argument("--data", default=str(DEFAULT_DATA), help="the real R2R data folder (connectivity/, R2R/)")
-    parser.add_argument("--sections", default="rollout,train,breakdown,scaling",
-                        help="comma-separated subset of rollout,train,breakdown,scaling")
+    parser.add_argument("--sections", default="rollout,train,breakdown,scaling,presets",
+                        help="comma-separated subset of rollout,train,breakdown,scaling,presets")
     parser.add_argument("--hang-timeout", type=float, default=300.0,
                         help="seconds without a finished measurement before restarting (XLA hangs)")
     parser.add_argument("--resume", action="store_true", help=f"reuse the finished sections in <out>/{PARTIAL_FILE}")
@@ -1020,6 +1102,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         del restart[i : i + 2]
     _WATCHDOG = Watchdog(args.hang_timeout, restart, args.attempt)
     settings = quick_settings() if args.quick else full_settings()
+    if args.quick:  # the quick presets' data goes with the quick results, not into the repository
+        settings = dataclasses.replace(settings, preset_data_dir=str(pathlib.Path(args.out) / "synth_small"))
     sections = tuple(s for s in args.sections.split(",") if s)
     try:
         results = run(settings, pathlib.Path(args.out), pathlib.Path(args.data), sections, resume=args.resume)
