@@ -30,6 +30,7 @@ from egp_jax.agent.step import (
     Hop,
     Mode,
     RolloutConfig,
+    decide,
     decision_step,
     encode_batch,
     exits_early,
@@ -151,10 +152,10 @@ def _rollout_batch_updates(
     carry = jax.vmap(lambda e, h, c, k: start_episode(agent, config, sim_params, e, h, c, k, chunks[0][2:]))(
         batch, h0, c0, keys)
 
-    def decide(c, step, episode, episode_text):
+    def decide_one(c, step, episode, episode_text):
         return decide(Context(agent, params, config, sim_params, episode, episode_text, Mode.SAMPLE), c, step)
 
-    decide_batch = _remat(config, jax.vmap(decide, in_axes=(0, None, 0, 0)))
+    decide_batch = _remat(config, jax.vmap(decide_one, in_axes=(0, None, 0, 0)))
 
     def step_fn(carry: EpisodeCarry, step: jax.Array):
         carry, record, pending = decide_batch(carry, step, batch, text)
