@@ -289,12 +289,17 @@ FINGERPRINT_SKIP = (
     "eval_batch_size", "data.max_eval_episodes", "data.eval_splits", "data.data_dir", "agent.vocab_size",
     "rollout.early_exit", "rollout.remat_decisions", "rollout.capacity_chunks",
 )
+# Config fields added after rows were recorded, with the value every earlier run had: at that
+# value a field is left out of the fingerprint, so that adding a field keeps the records valid.
+FINGERPRINT_LATER_FIELDS = {"rollout.max_jump_hops": None}
 
 
 def fingerprint(cfg: Config) -> str:
-    """A short hash of what makes a run this run: every config field but `FINGERPRINT_SKIP`."""
+    """A short hash of what makes a run this run: every config field but `FINGERPRINT_SKIP` (and
+    `FINGERPRINT_LATER_FIELDS` at their old values)."""
     flat = config_lib.flatten(cfg)
-    kept = {k: v for k, v in flat.items() if not any(k == f or k.startswith(f + ".") for f in FINGERPRINT_SKIP)}
+    kept = {k: v for k, v in flat.items() if not any(k == f or k.startswith(f + ".") for f in FINGERPRINT_SKIP)
+            and not (k in FINGERPRINT_LATER_FIELDS and v == FINGERPRINT_LATER_FIELDS[k])}
     return hashlib.sha256(json.dumps(kept, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -65,8 +65,10 @@ DRIVER = textwrap.dedent("""
     import sys
     import jax, numpy as np, optax
     from egp_jax.training import parallel, train
+    from egp_jax.training import state as state_lib
     from tests.test_parallel import one_step, tiny
 
+    from egp_jax import xla_setup
     xla_setup.enable_compilation_cache(sys.argv[3])
     assert jax.device_count() == 8, jax.devices()
     cfg = tiny(sys.argv[1])

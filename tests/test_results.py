@@ -134,6 +134,7 @@ def test_a_table_killed_mid_row_resumes_to_the_same_result(finished, data_dir, t
         import os, pathlib, signal, sys
         from egp_jax.training import checkpoint, train
         from experiments import results
+        from egp_jax import xla_setup
         xla_setup.enable_compilation_cache(sys.argv[3])
         write = checkpoint.write_integrity
         def write_or_die(step_dir, info):

@@ -215,6 +215,7 @@ def test_killed_run_resumes_past_a_partial_checkpoint(full_run, data_dir, tmp_pa
         import os, signal, sys
         from egp_jax.training import checkpoint, train
         from egp_jax import config
+        from egp_jax import xla_setup
         xla_setup.enable_compilation_cache(sys.argv[3])
         write = checkpoint.write_integrity
         def write_or_die(step_dir, info):

@@ -77,6 +77,10 @@ class RolloutConfig:
     to `capacity` and equal the single-group rollout's (tested); each group compiles its own
     decision body.
 
+    `max_jump_hops` (None: any) restricts the actions to nodes at most that many hops away on
+    the known graph, plus STOP: 1 takes graph jumps away from a trained EGP agent at test time
+    (a diagnostic of what its jumps are worth); training leaves it None.
+
     `remat_decisions` rematerialises each sampled decision in the backward pass
     (`jax.checkpoint`): reverse mode then keeps a decision's inputs only, not its intermediates,
     and recomputes it, trading step time for memory where memory bounds the batch (a GPU);
@@ -94,6 +98,7 @@ class RolloutConfig:
     early_exit: bool = True
     remat_decisions: bool = False
     capacity_chunks: int = 1
+    max_jump_hops: int | None = None
 
     def decision_chunks(self, max_degree: int) -> list[tuple[int, int, int, int]]:
         """The sampled rollout's decisions in `capacity_chunks` groups, each scanned with the
@@ -407,6 +412,10 @@ def decide(ctx: Context, carry: EpisodeCarry, step: jax.Array) -> tuple[EpisodeC
     graph = grow_graph(ctx, carry.graph, sim_state, seen, step)
     logits, action_mask = score_actions(ctx, graph, seen)
     routes, route_masks = known_routes(ctx, graph)
+    if cfg.max_jump_hops is not None:
+        near = jnp.sum(route_masks.astype(jnp.int32), axis=1) <= cfg.max_jump_hops
+        action_mask = action_mask & (near | (jnp.arange(graph.max_nodes) == graph.current))
+        logits = jnp.where(action_mask, logits, LARGE_NEGATIVE)
     target = supervision_target(ctx, carry, graph, action_mask, routes, route_masks)
     key, sample_key = jax.random.split(carry.key)
     action = choose_action(ctx, logits, sample_key)
