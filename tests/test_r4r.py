@@ -1,4 +1,4 @@
-"""Tests for egp_jax.r4r: the joining rule by hand, a networkx transcription, real counts."""
+"""Tests for egp_jax.env.r4r: the joining rule by hand, a networkx transcription, real counts."""
 import json
 
 import networkx as nx
@@ -9,7 +9,7 @@ from egp_jax.env.episodes import build_episodes, load_r2r_entries
 from egp_jax.env.tokenizer import EOS, PAD, UNK, Vocabulary
 from egp_jax.env.world import ScanGraph, World, load_world
 from egp_jax.errors import DataError
-from egp_jax.r4r import build_r4r, r4r_cli, r4r_counts
+from egp_jax.env.r4r import build_r4r, r4r_cli, r4r_counts
 
 
 def _line_world(n=10, scans=("s",)):

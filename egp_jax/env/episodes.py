@@ -3,7 +3,7 @@
 This is the only module that reads R2R/R4R episode JSON: a list of `{path_id: int, scan: str,
 path: [viewpoint ids], heading: float (radians), instructions: [str], distance?: float}`.
 Every instruction is one episode, named `instr_id = "<path_id>_<k>"` (k counts from 0 in the
-entry's instruction order). R4R files (see `egp_jax.r4r`) have the same fields plus extra ones
+entry's instruction order). R4R files (see `egp_jax.env.r4r`) have the same fields plus extra ones
 that are ignored here.
 
 A reference path with a single viewpoint is read as "no reference": test-split entries hold
@@ -130,7 +130,7 @@ def officially_scored(entry: dict) -> list[bool]:
     R2R's `tasks/R2R/eval.py` scores `<path_id>_0`, `_1`, `_2` of every path and ignores any
     other instruction (one real val_seen path has a fourth); R4R's evaluation scores every
     instruction. R4R entries are told apart by the `first_path_id` field its generator writes
-    (`egp_jax.r4r`, google-research's script).
+    (`egp_jax.env.r4r`, google-research's script).
     """
     n = len(entry["instructions"])
     if "first_path_id" in entry:
