@@ -836,7 +836,7 @@ def write_report(table: Table, records: Records, dirs: list[pathlib.Path]) -> di
 
 def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, only: list[str] | None = None,
               seeds: int | None = None, data_dir: str | None = None, report_only: bool = False,
-              measure: str = "auto", progress: bool = True) -> dict:
+              measure: str = "auto", progress: bool = True, only_seeds: list[int] | None = None) -> dict:
     """Trains and evaluates every unfinished (row, seed) of `table`, then writes the report.
 
     Args:
@@ -844,6 +844,8 @@ def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, o
       record: the committed records folder (`<record>/<table>/`), or None.
       only: row names to run (the report covers all recorded rows).
       seeds: seeds per row instead of the table's.
+      only_seeds: seed indices to run (others are reported if recorded, never trained), so
+        that two processes can train different seeds of a row side by side.
       data_dir: the data folder instead of the table's (tests).
       report_only: train nothing, rebuild the report from the records.
       measure: "auto" measures step times once every trained row is complete and none are
@@ -875,7 +877,8 @@ def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, o
         for seed in range(row.seeds):
             fp = row_fingerprint(owner, owned, seed, data_dir)
             rec = owner_records.get(owned, seed, fp)
-            if rec is None and not report_only and not (only and row.name not in only):
+            wanted = not (only and row.name not in only) and not (only_seeds is not None and seed not in only_seeds)
+            if rec is None and not report_only and wanted:
                 where = owner.name if owner is not table else table.name
                 print(f"[{where}] {row.name} seed {seed}: running", file=sys.stderr)
                 rec = (run_trained_seed(owner, owned, seed, out / owner.name, data_dir, progress) if row.trained
@@ -906,6 +909,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/results"))
     parser.add_argument("--record", type=pathlib.Path, default=pathlib.Path("docs/results"),
                         help="committed records folder ('none' to keep records under --out only)")
+    parser.add_argument("--only-seeds", default=None,
+                        help="comma-separated seed indices to run (e.g. '1' beside another process running '0')")
     parser.add_argument("--data", default=None, help="the data folder instead of the table's")
     parser.add_argument("--report", action="store_true", help="train nothing; rebuild the report")
     parser.add_argument("--measure", choices=["auto", "always", "never"], default="auto")
@@ -919,7 +924,8 @@ def main(argv: list[str] | None = None) -> None:
     record = None if str(args.record) == "none" else args.record
     run_table(table, out=args.out, record=record, only=args.only.split(",") if args.only else None,
               seeds=args.seeds, data_dir=args.data, report_only=args.report, measure=args.measure,
-              progress=not args.quiet)
+              progress=not args.quiet,
+              only_seeds=[int(s) for s in args.only_seeds.split(",")] if args.only_seeds else None)
 
 
 if __name__ == "__main__":
