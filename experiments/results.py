@@ -50,6 +50,7 @@ import numpy as np
 from egp_jax import config as config_lib
 from egp_jax import presets as configs
 from egp_jax import xla_setup
+from egp_jax.agent.networks import PolicyKind
 from egp_jax.config import Config
 from egp_jax.evaluation import evaluate
 from egp_jax.training import parallel, runs, train
@@ -334,6 +335,11 @@ def _finite(tree: Any) -> Any:
     return tree
 
 
+def _stamp(record: dict) -> str:
+    """When a seed record last changed: a diagnostic added later sets `updated`."""
+    return record.get("updated", record.get("finished", ""))
+
+
 class Records:
     """A table's records: `{"table", "version", "seeds": {"<row>/seed<s>": record}, "step_seconds", ...}`,
     kept identical in every file of `paths` (each written atomically).
@@ -362,7 +368,7 @@ class Records:
             return
         for key, rec in loaded.get("seeds", {}).items():
             mine = self.data["seeds"].get(key)
-            if mine is None or rec.get("finished", "") > mine.get("finished", ""):
+            if mine is None or _stamp(rec) > _stamp(mine):
                 self.data["seeds"][key] = rec
         for key, value in loaded.items():
             if key not in ("seeds", "summary") and key not in self.data:
@@ -465,19 +471,23 @@ def train_to_convergence(cfg: Config, run_dir: pathlib.Path, budget: Budget, pro
         iterations = grown
 
 
-def evaluate_best(run_dir: pathlib.Path, splits: tuple[str, ...], progress: bool = True) -> dict:
+def evaluate_best(run_dir: pathlib.Path, splits: tuple[str, ...], progress: bool = True,
+                  rollout_overrides: dict | None = None, tag: str = "") -> dict:
     """Restores the run's best checkpoint and evaluates whole splits: summaries, decision
-    statistics and success of episodes with and without a graph jump."""
+    statistics and success of episodes with and without a graph jump. `rollout_overrides`
+    changes the rollout at test time (a diagnostic: e.g. `{"max_jump_hops": 1}`); `tag` names
+    its result files."""
     run = runs.load_run(run_dir, list(splits), checkpoint="best")
     cfg = run.config
-    fn = evaluate.model_rollout_fn(run.agent, cfg.rollout, run.train_state.params,
+    rollout_cfg = dataclasses.replace(cfg.rollout, **(rollout_overrides or {}))
+    fn = evaluate.model_rollout_fn(run.agent, rollout_cfg, run.train_state.params,
                                    evaluate.stream_slots(cfg.eval_batch_size, run.mesh))
     key = runs.eval_key(cfg)
     out = {}
     for split in splits:
         result = evaluate.evaluate_split(fn, run.dataset, split, batch_size=cfg.eval_batch_size, key=key,
                                          max_episodes=cfg.data.max_eval_episodes, progress=progress, mesh=run.mesh)
-        evaluate.write_result(result, run_dir / "eval", f"best_step{run.step}")
+        evaluate.write_result(result, run_dir / "eval", f"best_step{run.step}{tag}")
         out[split] = {"metrics": _metrics_of(result.summary), "decisions": decision_summary(result),
                       "num_episodes": int(result.summary["num_episodes"])}
     return {"step": run.step, "splits": out}
@@ -518,6 +528,37 @@ def run_trained_seed(table: Table, row: Row, seed: int, out_dir: pathlib.Path, d
         "compile_seconds": compile_s, "wall_seconds_this_call": time.time() - wall,
         "eval": best["splits"], "curve": curve, "finished": _now(), "machine": machine(),
     }
+
+
+JUMPS_OFF = {"max_jump_hops": 1}  # the diagnostic: the trained EGP agent, its jumps disabled at test time
+
+
+def diagnose_jumps_off(table: Table, records: Records, out_dir: pathlib.Path, data_dir: str | None,
+                       progress: bool = True) -> int:
+    """Evaluates every recorded EGP seed's best checkpoint again with its global actions cut
+    to the current node's neighbours (`rollout.max_jump_hops=1`: frontier nodes one hop away and
+    STOP), and adds the result to the seed's record as `jumps_off`. What the planner's jumps are
+    worth to the trained agent; it needs the seed's run folder. Returns the seeds evaluated."""
+    done = 0
+    for row in table.rows:
+        if not row.trained or row.table is not None or configs.get(row.config).agent.policy is PolicyKind.LOCAL:
+            continue
+        for seed in range(row.seeds):
+            rec = records.get(row, seed, row_fingerprint(table, row, seed, data_dir))
+            if rec is None or "jumps_off" in rec:
+                continue
+            run_dir = out_dir / table.name / row.name / f"seed{seed}"
+            if not (run_dir / "checkpoints_best").is_dir():
+                print(f"[{table.name}] {row.name} seed {seed}: no run folder at {run_dir}, jumps-off diagnostic "
+                      "skipped", file=sys.stderr)
+                continue
+            print(f"[{table.name}] {row.name} seed {seed}: evaluating with jumps disabled", file=sys.stderr)
+            best = evaluate_best(run_dir, table.splits, progress, rollout_overrides=JUMPS_OFF, tag="_jumps_off")
+            if best["step"] != rec["best_step"]:
+                raise RuntimeError(f"{run_dir}: best checkpoint is step {best['step']}, the record's {rec['best_step']}")
+            records.put(row, seed, dict(rec, jumps_off=best["splits"], updated=_now()))
+            done += 1
+    return done
 
 
 def run_reference_seed(table: Table, row: Row, seed: int, data_dir: str | None) -> dict:
@@ -635,6 +676,15 @@ def summarize(table: Table, records: Records) -> dict:
             rows_out[row.name]["decisions"] = decisions
             if row.name in step_s:
                 rows_out[row.name]["step_seconds"] = step_s[row.name]["median_s"]
+            off = [r for r in seeds if "jumps_off" in r]
+            if off:
+                rows_out[row.name]["jumps_off"] = {
+                    "seeds": [r["seed"] for r in off],
+                    "with": {split: {k: _stats([r["eval"][split]["metrics"].get(k) for r in off]) for _, k, _ in METRICS}
+                             for split in table.splits},
+                    "without": {split: {k: _stats([r["jumps_off"][split]["metrics"].get(k) for r in off])
+                                        for _, k, _ in METRICS} for split in table.splits},
+                }
     trained = [r for r in table.rows if r.trained and "step_seconds" in rows_out[r.name]]
     equal = None
     if trained and all(rows_out[r.name]["complete"] for r in trained):
@@ -739,6 +789,23 @@ def format_report(table: Table, records: Records, summary: dict) -> str:
                              f"{pct('jump_share_of_moves')} | {pct('backtrack_share_of_moves')} | "
                              f"{pct('episodes_with_jump')} | {pct('sr_with_jump')} | {pct('sr_without_jump')} |")
         lines.append("")
+    off_rows = [r for r in table.rows if "jumps_off" in rows[r.name]]
+    if off_rows:
+        lines.extend(["## Diagnostic: the trained EGP agent with its jumps disabled at test time", "",
+                      "The same best checkpoints, evaluated again with `rollout.max_jump_hops=1` (the actions cut "
+                      "to the frontier nodes one hop away and STOP; no jump and no return to an earlier frontier).", "",
+                      "| agent | split | SR with jumps | SR jumps off | SPL with jumps | SPL jumps off | "
+                      "SR: off − with | seeds |", "|---|---|---|---|---|---|---|---|"])
+        for r in off_rows:
+            d = rows[r.name]["jumps_off"]
+            for split in table.splits:
+                w, o = d["with"][split], d["without"][split]
+                lines.append(f"| {r.label} | {split} | {_fmt(w['success_rate'][0] * 100, w['success_rate'][1] * 100)} | "
+                             f"{_fmt(o['success_rate'][0] * 100, o['success_rate'][1] * 100)} | "
+                             f"{_fmt(w['spl'][0] * 100, w['spl'][1] * 100)} | {_fmt(o['spl'][0] * 100, o['spl'][1] * 100)} | "
+                             f"{_difference(o['success_rate'], w['success_rate'], 100.0, len(d['seeds']))} | "
+                             f"{len(d['seeds'])} |")
+        lines.append("")
     step_s = records.data.get("step_seconds")
     if step_s:
         per = ", ".join(f"{n} {v['median_s']:.3f} s" for n, v in step_s["rows"].items())
@@ -836,7 +903,8 @@ def write_report(table: Table, records: Records, dirs: list[pathlib.Path]) -> di
 
 def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, only: list[str] | None = None,
               seeds: int | None = None, data_dir: str | None = None, report_only: bool = False,
-              measure: str = "auto", progress: bool = True, only_seeds: list[int] | None = None) -> dict:
+              measure: str = "auto", progress: bool = True, only_seeds: list[int] | None = None,
+              jumps_off: bool = False) -> dict:
     """Trains and evaluates every unfinished (row, seed) of `table`, then writes the report.
 
     Args:
@@ -888,6 +956,8 @@ def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, o
                 print(f"[{table.name}] {row.name} seed {seed}: recorded, skipped", file=sys.stderr)
             if rec is not None and owner is not table and records.get(row, seed, fp) != rec:
                 records.put(row, seed, rec)  # a copy, so that this table's records stand alone
+    if jumps_off:
+        diagnose_jumps_off(table, records, out, data_dir, progress)
     trained = [r for r in table.rows if r.trained]
     complete = all(owner_of(r)[2].get(owner_of(r)[1], s, row_fingerprint(*owner_of(r)[:2], s, data_dir)) is not None
                    for r in trained for s in range(r.seeds))
@@ -911,6 +981,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="committed records folder ('none' to keep records under --out only)")
     parser.add_argument("--only-seeds", default=None,
                         help="comma-separated seed indices to run (e.g. '1' beside another process running '0')")
+    parser.add_argument("--jumps-off", action="store_true",
+                        help="also evaluate every recorded EGP seed with its graph jumps disabled (a diagnostic)")
     parser.add_argument("--data", default=None, help="the data folder instead of the table's")
     parser.add_argument("--report", action="store_true", help="train nothing; rebuild the report")
     parser.add_argument("--measure", choices=["auto", "always", "never"], default="auto")
@@ -925,7 +997,8 @@ def main(argv: list[str] | None = None) -> None:
     run_table(table, out=args.out, record=record, only=args.only.split(",") if args.only else None,
               seeds=args.seeds, data_dir=args.data, report_only=args.report, measure=args.measure,
               progress=not args.quiet,
-              only_seeds=[int(s) for s in args.only_seeds.split(",")] if args.only_seeds else None)
+              only_seeds=[int(s) for s in args.only_seeds.split(",")] if args.only_seeds else None,
+              jumps_off=args.jumps_off)
 
 
 if __name__ == "__main__":

@@ -179,3 +179,23 @@ def test_records_of_two_processes_merge(tmp_path):
     first.put(table.row("random"), 1, {"row": "random", "finished": "2026-01-01T00:00:02"})
     for path in paths:
         assert set(json.loads(path.read_text())["seeds"]) == {"random/seed0", "random/seed1", "tiny/seed0"}
+
+
+def test_the_jumps_off_diagnostic_adds_to_the_records_and_the_report(finished, data_dir, tmp_path):
+    import shutil
+
+    base, _ = finished
+    shutil.copytree(base / "runs", tmp_path / "runs")
+    shutil.copytree(base / "docs", tmp_path / "docs")
+    table = results.get_table("tiny")
+    results.run_table(table, out=tmp_path / "runs", record=tmp_path / "docs", data_dir=str(data_dir), progress=False,
+                      jumps_off=True, measure="never")
+    record = json.loads((tmp_path / "docs" / "tiny" / "results.json").read_text())["seeds"]["tiny/seed0"]
+    reference = json.loads((base / "docs" / "tiny" / "results.json").read_text())["seeds"]["tiny/seed0"]
+    assert record["eval"] == reference["eval"] and record["updated"] >= record["finished"]
+    for split in ("val_seen", "val_unseen"):
+        off = record["jumps_off"][split]
+        assert off["num_episodes"] == 16 and off["decisions"]["jump_share_of_moves"] == 0.0
+    assert "jumps disabled at test time" in (tmp_path / "docs" / "tiny" / "table.md").read_text()
+    assert "random" not in {k.split("/")[0] for k, r in json.loads(
+        (tmp_path / "docs" / "tiny" / "results.json").read_text())["seeds"].items() if "jumps_off" in r}

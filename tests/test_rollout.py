@@ -235,3 +235,16 @@ def test_streamed_rollout_equals_the_batched_one(policy):
             # Other batch shapes round differently (logits of size ~10 agree to ~4e-5).
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4, err_msg=f"{slots} slots: {jax.tree_util.keystr(path)}")
 
+
+
+def test_max_jump_hops_cuts_the_global_actions_to_neighbours():
+    """The jumps-off diagnostic (`max_jump_hops=1`): EGP acts on frontier nodes one hop away
+    and STOP only; unrestricted, the same untrained agent does jump."""
+    world, sim_params, agent, params, batch = _setup()
+    near = dataclasses.replace(CONFIG, max_jump_hops=1)
+    for config, jumps in ((CONFIG, True), (near, False)):
+        fn = jax.jit(lambda p, b, k, c=config: rollout_lib.rollout(agent, p, c, sim_params, b, k, Mode.SAMPLE))
+        hops = np.concatenate([np.asarray(fn(params, batch, jax.random.key(s)).route_hops) for s in range(3)])
+        assert bool(hops.max() > 1) is jumps, hops
+    out = jax.device_get(fn(params, batch, jax.random.key(0)))
+    assert np.all(out.route_hops <= 1) and np.all(out.num_invalid_steps == 0)
