@@ -6,7 +6,7 @@ RUN ?= runs/synth
 SPLIT ?= val_unseen
 CONFIG ?= synth
 
-.PHONY: setup test train eval data bench clean-venv
+.PHONY: setup test test-all train eval data bench clean-venv
 
 setup: .venv/.stamp
 
@@ -18,9 +18,19 @@ setup: .venv/.stamp
 	@touch $@
 
 # pytest exits 5 when it collects no test; that is a failure here, as any non-zero code is.
+# The suite runs in TEST_WORKERS processes (pytest-xdist), one test file per process at a time,
+# so that a file's module fixtures compile once.
+# `make test` leaves out the checks marked slow (the benchmark harness end to end); `make
+# test-all` runs every test.
+TEST_WORKERS ?= 2
+PYTEST := $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 test: setup
-	$(PY) -m pytest -q tests; rc=$$?; \
+	$(PYTEST) -m "not slow" tests; rc=$$?; \
 	  if [ $$rc -eq 5 ]; then echo "make test: no tests were collected" >&2; fi; exit $$rc
+
+test-all: setup
+	$(PYTEST) tests; rc=$$?; \
+	  if [ $$rc -eq 5 ]; then echo "make test-all: no tests were collected" >&2; fi; exit $$rc
 
 data: setup
 	$(PY) -m egp_jax data synth --out $(DATA)

@@ -1,11 +1,17 @@
 """Shared test fixtures and settings.
 
 Rank promotion raises so that silent broadcasting bugs fail loudly (as equinox's tests do).
+The tests compile far more than they run (hundreds of small programs, each run a few times),
+so XLA's backend optimisations are off (`JAX_DISABLE_MOST_OPTIMIZATIONS`: LLVM at -O0, about
+1.5x less time per compile-bound test here); the HLO passes, and so what is computed, stay as in
+training. Set `JAX_DISABLE_MOST_OPTIMIZATIONS=0` to test the optimised programs.
 """
 import os
 import pathlib
 
-from egp_jax.xla_setup import single_threaded_eigen
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")  # before jax is imported; subprocesses inherit it
+
+from egp_jax.xla_setup import single_threaded_eigen  # noqa: E402
 
 single_threaded_eigen()  # before the backend starts; the tests' subprocesses inherit it
 
@@ -13,6 +19,8 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
+# In case a plugin imported jax before this file set the variable.
+jax.config.update("jax_disable_most_optimizations", os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] not in ("0", "false"))
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED_DATA = pathlib.Path(os.environ.get("EGP_SHARED_DATA", REPO.parent / "shared" / "data"))

@@ -111,6 +111,7 @@ def test_flop_count_weights_while_bodies_by_the_given_trip_count():
     assert once["dot"] == 2 * 8**3 and thrice["dot"] == 3 * once["dot"]
 
 
+@pytest.mark.slow  # every section's programs compiled at tiny sizes: minutes; `make test-all` runs it
 def test_quick_bench_runs_end_to_end(shared_data, tmp_path):
     out = tmp_path / "bench"
     assert bench_run.main(["--out", str(out), "--quick", "--data", str(shared_data)]) == 0

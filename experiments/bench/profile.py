@@ -4,6 +4,7 @@ attributed to the JAX operation it came from.
     python -m experiments.bench.profile --nodes 134 --batch 28      # the planner at R2R capacity
     python -m experiments.bench.profile --nodes 1024 --batch 8      # the scaling curve's last point
     python -m experiments.bench.profile --step --batch 28           # one whole train step
+    python -m experiments.bench.profile --preset synth              # a preset's step on its own data
 
 The planner mode profiles its forward + backward pass on the benchmark's random graphs (E = 2N,
 `graphs.random_graph_arrays`) with the `r2r` preset's planner (`pool/...` is GNN_L, `plan/...`
@@ -96,6 +97,34 @@ def profile_step(batch: int, reps: int, out: pathlib.Path, top: int, data_dir: p
     return {"wall_s": wall, **_report(title, by_part, by_label, top)}
 
 
+def profile_preset_step(name: str, reps: int, out: pathlib.Path, top: int, data_dir: str | None = None) -> dict:
+    """One train step of preset `name` exactly as `egp train --config name` runs it: its own data
+    (or `data_dir`), features and batch size, untrained parameters."""
+    from egp_jax import config as config_lib
+    from egp_jax import presets
+    from egp_jax.training import train
+
+    cfg = presets.get(name)
+    if data_dir is not None:
+        cfg = config_lib.override(cfg, [f"data.data_dir={data_dir}"])
+    dataset = train.prepare_dataset(cfg, progress=False)
+    cfg = state_lib.effective_config(cfg, dataset)
+    state = state_lib.fresh_train_state(cfg, dataset, None)
+    split = dataset.splits[cfg.data.train_split]
+    batch = split.batch(state_lib.batch_indices(cfg.seed, 0, len(split), cfg.batch_size))
+    args = (state, dataset.sim_params, batch)
+    step_fn = state_lib.make_train_step(state_lib.make_agent(cfg), cfg.rollout, cfg.optim)
+    compiled = step_fn.lower(*args).compile()
+    wall, by_op = trace.trace_op_times(compiled, args, reps, out)
+    by_part: collections.Counter = collections.Counter()
+    by_label: collections.Counter = collections.Counter()
+    for op_name, us in by_op.items():
+        by_part[trace.step_part(op_name)] += us
+        by_label[trace.label(op_name)] += us
+    title = f"train step ({cfg.name}), batch {cfg.batch_size}: wall {wall:.3f} s a step"
+    return {"wall_s": wall, **_report(title, by_part, by_label, top)}
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--nodes", type=int, default=134, help="graph capacity N (E = 2N)")
@@ -105,8 +134,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/profile"))
     parser.add_argument("--step", action="store_true", help="profile one whole train step instead of the planner")
     parser.add_argument("--data", type=pathlib.Path, default=bench.DEFAULT_DATA, help="the real R2R data (--step)")
+    parser.add_argument("--preset", default=None,
+                        help="profile a preset's train step on its own data (e.g. synth, synth_local)")
     args = parser.parse_args(argv)
-    if args.step:
+    if args.preset:
+        profile_preset_step(args.preset, args.reps, args.out, args.top,
+                            None if args.data == bench.DEFAULT_DATA else str(args.data))
+    elif args.step:
         profile_step(args.batch, args.reps, args.out, args.top, args.data)
     else:
         profile(args.nodes, args.batch, args.reps, args.out, args.top)
