@@ -653,6 +653,12 @@ def _fmt(mean: float, sd: float, digits: int = 1) -> str:
     return f"{mean:.{digits}f} ± {sd:.{digits}f}"
 
 
+def _metric_stats(items: list, splits: tuple[str, ...], metrics_of: Callable[[Any, str], dict]) -> dict:
+    """`{split: {metric: (mean, sd)}}` over `items`, `metrics_of(item, split)` giving one item's metrics."""
+    return {split: {key: _stats([metrics_of(item, split).get(key) for item in items]) for _, key, _ in METRICS}
+            for split in splits}
+
+
 def summarize(table: Table, records: Records) -> dict:
     """Means and standard deviations per row, at convergence and at equal training time."""
     step_s = records.data.get("step_seconds", {}).get("rows", {})
@@ -663,8 +669,7 @@ def summarize(table: Table, records: Records) -> dict:
         rows_out[row.name] = {"label": row.label, "seeds": [r["seed"] for r in seeds], "complete": len(seeds) == row.seeds}
         if not seeds:
             continue
-        conv = {split: {key: _stats([r["eval"][split]["metrics"].get(key) for r in seeds])
-                        for _, key, _ in METRICS} for split in table.splits}
+        conv = _metric_stats(seeds, table.splits, lambda r, split: r["eval"][split]["metrics"])
         rows_out[row.name]["at_convergence"] = conv
         if row.trained:
             rows_out[row.name]["best_step"] = _stats([r["best_step"] for r in seeds])
@@ -680,10 +685,8 @@ def summarize(table: Table, records: Records) -> dict:
             if off:
                 rows_out[row.name]["jumps_off"] = {
                     "seeds": [r["seed"] for r in off],
-                    "with": {split: {k: _stats([r["eval"][split]["metrics"].get(k) for r in off]) for _, k, _ in METRICS}
-                             for split in table.splits},
-                    "without": {split: {k: _stats([r["jumps_off"][split]["metrics"].get(k) for r in off])
-                                        for _, k, _ in METRICS} for split in table.splits},
+                    "with": _metric_stats(off, table.splits, lambda r, split: r["eval"][split]["metrics"]),
+                    "without": _metric_stats(off, table.splits, lambda r, split: r["jumps_off"][split]["metrics"]),
                 }
     trained = [r for r in table.rows if r.trained and "step_seconds" in rows_out[r.name]]
     equal = None
@@ -696,8 +699,7 @@ def summarize(table: Table, records: Records) -> dict:
                      (records.data["seeds"][f"{r.name}/seed{s}"] for s in range(r.seeds))]
             equal["rows"][r.name] = {
                 "max_step": max_step, "steps": [p["step"] for p in picks],
-                "metrics": {split: {key: _stats([p["eval"][split].get(key) for p in picks]) for _, key, _ in METRICS}
-                            for split in table.splits},
+                "metrics": _metric_stats(picks, table.splits, lambda p, split: p["eval"][split]),
             }
     return {"rows": rows_out, "equal_time": equal}
 

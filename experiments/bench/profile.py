@@ -80,6 +80,17 @@ def profile(nodes: int, batch: int, reps: int, out: pathlib.Path, top: int) -> d
     return {"wall_s": wall, **_report(title, parts, by_label, top)}
 
 
+def _profile_train_step(compiled, args: tuple, reps: int, out: pathlib.Path, top: int, name: str) -> dict:
+    """Traces a compiled train step and splits its op time by part of the step and by operation."""
+    wall, by_op = trace.trace_op_times(compiled, args, reps, out)
+    by_part: collections.Counter = collections.Counter()
+    by_label: collections.Counter = collections.Counter()
+    for op_name, us in by_op.items():
+        by_part[trace.step_part(op_name)] += us
+        by_label[trace.label(op_name)] += us
+    return {"wall_s": wall, **_report(f"{name}: wall {wall:.3f} s a step", by_part, by_label, top)}
+
+
 def profile_step(batch: int, reps: int, out: pathlib.Path, top: int, data_dir: pathlib.Path,
                  settings: "bench.BenchSettings | None" = None) -> dict:
     """One train step of the benchmark's configuration (default: the `r2r` preset, as `make bench`)."""
@@ -87,42 +98,16 @@ def profile_step(batch: int, reps: int, out: pathlib.Path, top: int, data_dir: p
     optimizer = state_lib.make_optimizer(setup.cfg.optim)
     args = (setup.train_state(optimizer), setup.dataset.sim_params, setup.batch(batch))
     compiled = jax.jit(state_lib.make_train_step(setup.agent, setup.cfg.rollout, setup.cfg.optim)).lower(*args).compile()
-    wall, by_op = trace.trace_op_times(compiled, args, reps, out)
-    by_part: collections.Counter = collections.Counter()
-    by_label: collections.Counter = collections.Counter()
-    for op_name, us in by_op.items():
-        by_part[trace.step_part(op_name)] += us
-        by_label[trace.label(op_name)] += us
-    title = f"train step ({setup.cfg.name}), batch {batch}: wall {wall:.2f} s a step"
-    return {"wall_s": wall, **_report(title, by_part, by_label, top)}
+    return _profile_train_step(compiled, args, reps, out, top, f"train step ({setup.cfg.name}), batch {batch}")
 
 
 def profile_preset_step(name: str, reps: int, out: pathlib.Path, top: int, data_dir: str | None = None) -> dict:
     """One train step of preset `name` exactly as `egp train --config name` runs it: its own data
     (or `data_dir`), features and batch size, untrained parameters."""
-    from egp_jax import config as config_lib
-    from egp_jax import presets
-    from egp_jax.training import train
-
-    cfg = presets.get(name)
-    if data_dir is not None:
-        cfg = config_lib.override(cfg, [f"data.data_dir={data_dir}"])
-    dataset = train.prepare_dataset(cfg, progress=False)
-    cfg = state_lib.effective_config(cfg, dataset)
-    state = state_lib.fresh_train_state(cfg, dataset, None)
-    split = dataset.splits[cfg.data.train_split]
-    batch = split.batch(state_lib.batch_indices(cfg.seed, 0, len(split), cfg.batch_size))
-    args = (state, dataset.sim_params, batch)
-    step_fn = state_lib.make_train_step(state_lib.make_agent(cfg), cfg.rollout, cfg.optim)
-    compiled = step_fn.lower(*args).compile()
-    wall, by_op = trace.trace_op_times(compiled, args, reps, out)
-    by_part: collections.Counter = collections.Counter()
-    by_label: collections.Counter = collections.Counter()
-    for op_name, us in by_op.items():
-        by_part[trace.step_part(op_name)] += us
-        by_label[trace.label(op_name)] += us
-    title = f"train step ({cfg.name}), batch {cfg.batch_size}: wall {wall:.3f} s a step"
-    return {"wall_s": wall, **_report(title, by_part, by_label, top)}
+    p = bench.preset_step(name, data_dir)
+    args = (p.state, p.sim_params, p.batch(0))
+    return _profile_train_step(p.step_fn.lower(*args).compile(), args, reps, out, top,
+                               f"train step ({p.cfg.name}), batch {p.cfg.batch_size}")
 
 
 def main(argv: list[str] | None = None) -> None:

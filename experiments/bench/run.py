@@ -40,7 +40,7 @@ import statistics
 import sys
 import threading
 import time
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -568,23 +568,20 @@ def measure_train(bench: Bench) -> dict[str, Any]:
             return metrics
         return call
 
-    def sampled(params, batch, key):
-        return jax.device_get(jax.jit(
-            lambda p, b, k: rollout_lib.rollout(agent, p, cfg.rollout, sp, b, k, Mode.SAMPLE))(params, batch, key))
+    # One jitted sampled rollout (one compile) whose outputs give the route-update rounds and the real work.
+    sample = jax.jit(lambda p, b, k: rollout_lib.rollout(agent, p, cfg.rollout, sp, b, k, Mode.SAMPLE))
 
-    def update_rounds(params, batch, key) -> float:
+    def update_rounds(rolled) -> float:
         """Mean route-update rounds per decision (the trip count of the sampled rollout's
-        while loops, `_batch_route_updates`) of the rollout with this key."""
-        rolled = sampled(params, batch, key)
+        while loops, `_batch_route_updates`) of a sampled rollout's outputs."""
         hops = np.where(rolled.active, rolled.route_hops, 0)[:, :-1]  # the last decision updates nothing
         rounds = np.minimum(np.maximum(hops - 1, 0), cfg.rollout.num_route_updates).max(axis=0)
         return float(rounds.sum() / cfg.rollout.max_decisions)
 
-    def real_work(params, batch, key) -> dict[str, float]:
+    def real_work(rolled) -> dict[str, float]:
         """How much of what the step computes is real: decisions of running episodes among all
         scanned, and node slots holding real nodes of running episodes among all the planner
         reads (slots x decisions x episodes at full capacity)."""
-        rolled = sampled(params, batch, key)
         active = np.asarray(rolled.active, np.float64)
         capacity = cfg.rollout.capacity(sp.max_degree)[0]
         return {"active_decisions": float(active.mean()),
@@ -595,11 +592,11 @@ def measure_train(bench: Bench) -> dict[str, Any]:
     compiled, compile_time = compile_timed(step_fn, bench.train_state(optimizer), sp, batch)
     t = repeat({"step": chained(compiled, lambda _: batch)}, s)["step"]
     # The first step's rollout key, as `egp_jax.training.state.train_step` splits it.
-    trips = update_rounds(bench.params, batch, jax.random.split(bench.train_state(optimizer).key)[1])
-    flops = count_flops(step_fn, bench.train_state(optimizer), sp, batch, while_trips=trips)
+    rolled = jax.device_get(sample(bench.params, batch, jax.random.split(bench.train_state(optimizer).key)[1]))
+    flops = count_flops(step_fn, bench.train_state(optimizer), sp, batch, while_trips=update_rounds(rolled))
     out["step"] = {"batch": s.train_batch, **t, "compile": compile_time, "memory": memory_bytes(compiled),
                    "flops": flops, "xla_cost": xla_cost(compiled), "flops_per_s": flops["total"] / t["median_s"],
-                   "real_work": real_work(bench.params, batch, jax.random.split(bench.train_state(optimizer).key)[1])}
+                   "real_work": real_work(rolled)}
 
     if s.measure_forward:
         # The student-forced rollout and the loss without the gradient: the step minus this is
@@ -613,7 +610,7 @@ def measure_train(bench: Bench) -> dict[str, Any]:
         t = repeat({"forward": lambda: fwd(bench.params, sp, batch, key)}, s)["forward"]
         out["forward"] = {"batch": s.train_batch, **t, "compile": fwd_compile,
                           "flops": count_flops(forward, bench.params, sp, batch, key,
-                                               while_trips=update_rounds(bench.params, batch, key))}
+                                               while_trips=update_rounds(jax.device_get(sample(bench.params, batch, key))))}
 
     # A full iteration as the training loop runs it: choose the episodes, assemble and transfer
     # the batch, run the step (the loop fetches the metrics only at log time).
@@ -829,24 +826,43 @@ def measure_scaling(bench: Bench) -> dict[str, Any]:
 # Report
 
 
+class PresetStep(NamedTuple):
+    """A preset's train step as `egp train --config NAME` runs it (see `preset_step`)."""
+    cfg: Config
+    sim_params: Any
+    state: Any
+    step_fn: Callable
+    batch: Callable[[int], Any]  # training step k -> its batch
+
+
+def preset_step(name: str, data_dir: str | None = None) -> PresetStep:
+    """Preset `name` on its own data (or `data_dir`; synth data is generated when missing),
+    features and batch size: its config, world tables, untrained train state, jitted train step
+    and the batch of each training step."""
+    cfg = configs.get(name)
+    if data_dir is not None:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=data_dir))
+    dataset = train_lib.prepare_dataset(cfg, progress=False)
+    cfg = state_lib.effective_config(cfg, dataset)
+    split = dataset.splits[cfg.data.train_split]
+    return PresetStep(
+        cfg, dataset.sim_params, state_lib.fresh_train_state(cfg, dataset, None),
+        state_lib.make_train_step(state_lib.make_agent(cfg), cfg.rollout, cfg.optim),
+        lambda k: split.batch(state_lib.batch_indices(cfg.seed, k, len(split), cfg.batch_size)))
+
+
 def measure_presets(settings: BenchSettings) -> dict[str, Any]:
     """The train steps of an EGP preset and its local baseline (`settings.preset_pair`, by
     default `make train`'s `synth` and `synth_local`) on their own data, alternated in one
     process: median step time of each, their ratio, and their compile times."""
     steps = {}
     for name in settings.preset_pair:
-        cfg = configs.get(name)
-        if settings.preset_data_dir is not None:
-            cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=settings.preset_data_dir))
-        dataset = train_lib.prepare_dataset(cfg, progress=False)
-        cfg = state_lib.effective_config(cfg, dataset)
-        split = dataset.splits[cfg.data.train_split]
-        step_fn = state_lib.make_train_step(state_lib.make_agent(cfg), cfg.rollout, cfg.optim)
-        holder = {"state": state_lib.fresh_train_state(cfg, dataset, None), "step": 0}
-        batch = lambda k: split.batch(state_lib.batch_indices(cfg.seed, k, len(split), cfg.batch_size))  # noqa: E731
-        compiled, compile_time = compile_timed(step_fn, holder["state"], dataset.sim_params, batch(0))
+        p = preset_step(name, settings.preset_data_dir)
+        cfg, batch = p.cfg, p.batch
+        holder = {"state": p.state, "step": 0}
+        compiled, compile_time = compile_timed(p.step_fn, holder["state"], p.sim_params, batch(0))
 
-        def call(compiled=compiled, holder=holder, batch=batch, sim_params=dataset.sim_params):
+        def call(compiled=compiled, holder=holder, batch=batch, sim_params=p.sim_params):
             holder["state"], metrics = compiled(holder["state"], sim_params, batch(holder["step"]))
             holder["step"] += 1
             return metrics
