@@ -126,12 +126,14 @@ def fully_connected_edges(connectivity: jax.Array, feature: jax.Array) -> EdgeLi
 
 
 # Up to this many (edge, node) pairs, gathers from nodes and sums into nodes run as one-hot
-# matmuls. On CPU (and in batched vmaps) XLA's gather/scatter lowerings are serial loops, and the
-# backward pass of a gather is a scatter-add: a [B, E, N] one-hot contraction is several times
-# faster at the sizes of an R2R episode (N ~ 134, E ~ 266) and exact (one nonzero per row,
-# HIGHEST precision). Larger graphs (the scaling benchmark) keep O(N + E) index ops, so memory
-# stays linear in N + E.
-ONE_HOT_MAX_PAIRS = 1 << 17
+# matmuls ([E, N] one-hot contractions, exact: one nonzero per row, HIGHEST precision); beyond
+# it as O(N + E) index ops (gathers, segment sums), whose memory stays linear in N + E. The
+# default, 0, takes index ops everywhere: measured on 2026-12-16 (jax 0.10.2, the 2-core CPU,
+# whole train steps in one process, alternated), index ops beat one-hot matmuls at every preset
+# (`synth` 0.323 vs 0.387 s, `r2r_cpu` 0.382 vs 0.462 s, `r2r` at batch 28 5.58 vs 6.50 s, with
+# 20-30% less scratch memory). Earlier versions used one-hot matmuls up to 2^17 pairs, then the
+# faster choice at R2R sizes; the switch stays for backends where it may pay again.
+ONE_HOT_MAX_PAIRS = 0
 
 
 @struct.dataclass
