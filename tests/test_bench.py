@@ -111,6 +111,27 @@ def test_flop_count_weights_while_bodies_by_the_given_trip_count():
     assert once["dot"] == 2 * 8**3 and thrice["dot"] == 3 * once["dot"]
 
 
+def test_real_work_counts_running_episodes_real_nodes_in_the_scanned_slots():
+    """The real-work fractions of a sampled rollout, by hand: 2 episodes, 4 decisions in 2
+    capacity groups."""
+    from types import SimpleNamespace
+
+    from egp_jax.agent.rollout import RolloutConfig
+
+    config = RolloutConfig(max_decisions=4, top_k=16, capacity_chunks=2)
+    chunks = config.decision_chunks(4)
+    (_, _, first_slots, _), (_, _, last_slots, _) = chunks
+    full = config.capacity(4)[0]
+    assert first_slots < last_slots <= full
+    rolled = SimpleNamespace(active=np.array([[1, 1, 1, 0], [1, 1, 0, 0]], bool),
+                             num_nodes=np.array([[3, 5, 7, 7], [2, 4, 4, 4]]))
+    work = bench_run.real_work(config, 4, rolled)
+    real = 3 + 5 + 7 + 2 + 4
+    assert work["active_decisions"] == pytest.approx(5 / 8)
+    assert work["real_node_slots"] == pytest.approx(real / (8 * full))
+    assert work["real_node_slots_scanned"] == pytest.approx(real / (2 * (2 * first_slots + 2 * last_slots)))
+
+
 @pytest.mark.slow  # every section's programs compiled at tiny sizes: minutes; `make test-all` runs it
 def test_quick_bench_runs_end_to_end(shared_data, tmp_path):
     out = tmp_path / "bench"
@@ -133,7 +154,8 @@ def test_quick_bench_runs_end_to_end(shared_data, tmp_path):
     assert set(results["presets"]["rows"]) == {"tiny", "tiny_local"} and results["presets"]["egp_over_local"] > 0
     assert (out / "synth_small" / "manifest.json").is_file()  # the presets' data went with the results
     work = results["train"]["step"]["real_work"]
-    assert 0 < work["real_node_slots"] < work["active_decisions"] <= 1
+    assert 0 < work["real_node_slots"] <= work["real_node_slots_scanned"] < work["active_decisions"] <= 1
+    assert results["presets"]["rows"]["tiny"]["real_work"]["real_node_slots_scanned"] > 0
     assert len(results["machine"]["load_start"]) == 3 and len(results["machine"]["load_end"]) == 3
 
 

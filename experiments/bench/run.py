@@ -578,15 +578,6 @@ def measure_train(bench: Bench) -> dict[str, Any]:
         rounds = np.minimum(np.maximum(hops - 1, 0), cfg.rollout.num_route_updates).max(axis=0)
         return float(rounds.sum() / cfg.rollout.max_decisions)
 
-    def real_work(rolled) -> dict[str, float]:
-        """How much of what the step computes is real: decisions of running episodes among all
-        scanned, and node slots holding real nodes of running episodes among all the planner
-        reads (slots x decisions x episodes at full capacity)."""
-        active = np.asarray(rolled.active, np.float64)
-        capacity = cfg.rollout.capacity(sp.max_degree)[0]
-        return {"active_decisions": float(active.mean()),
-                "real_node_slots": float((active * rolled.num_nodes).sum() / (active.size * capacity))}
-
     out: dict[str, Any] = {}
     batch = bench.batch(s.train_batch)
     compiled, compile_time = compile_timed(step_fn, bench.train_state(optimizer), sp, batch)
@@ -596,7 +587,7 @@ def measure_train(bench: Bench) -> dict[str, Any]:
     flops = count_flops(step_fn, bench.train_state(optimizer), sp, batch, while_trips=update_rounds(rolled))
     out["step"] = {"batch": s.train_batch, **t, "compile": compile_time, "memory": memory_bytes(compiled),
                    "flops": flops, "xla_cost": xla_cost(compiled), "flops_per_s": flops["total"] / t["median_s"],
-                   "real_work": real_work(rolled)}
+                   "real_work": real_work(cfg.rollout, sp.max_degree, rolled)}
 
     if s.measure_forward:
         # The student-forced rollout and the loss without the gradient: the step minus this is
@@ -826,6 +817,22 @@ def measure_scaling(bench: Bench) -> dict[str, Any]:
 # Report
 
 
+def real_work(config: rollout_lib.RolloutConfig, max_degree: int, rolled) -> dict[str, float]:
+    """How much of what a sampled rollout computes is real: the decisions of running episodes
+    among all scanned, and the node slots holding real nodes of running episodes among all the
+    planner reads, at full capacity (`real_node_slots`) and in the slots each decision's capacity
+    group actually holds (`real_node_slots_scanned`, equal with one group)."""
+    active = np.asarray(rolled.active, np.float64)  # [B, T]
+    nodes = np.asarray(rolled.num_nodes, np.float64)
+    real = float((active * nodes).sum())
+    scanned = np.zeros(config.max_decisions)
+    for first, end, max_nodes, _ in config.decision_chunks(max_degree):
+        scanned[first:end] = max_nodes
+    return {"active_decisions": float(active.mean()),
+            "real_node_slots": real / (active.size * config.capacity(max_degree)[0]),
+            "real_node_slots_scanned": real / (active.shape[0] * scanned.sum())}
+
+
 class PresetStep(NamedTuple):
     """A preset's train step as `egp train --config NAME` runs it (see `preset_step`)."""
     cfg: Config
@@ -855,7 +862,7 @@ def measure_presets(settings: BenchSettings) -> dict[str, Any]:
     """The train steps of an EGP preset and its local baseline (`settings.preset_pair`, by
     default `make train`'s `synth` and `synth_local`) on their own data, alternated in one
     process: median step time of each, their ratio, and their compile times."""
-    steps = {}
+    steps, work = {}, {}
     for name in settings.preset_pair:
         p = preset_step(name, settings.preset_data_dir)
         cfg, batch = p.cfg, p.batch
@@ -868,10 +875,17 @@ def measure_presets(settings: BenchSettings) -> dict[str, Any]:
             return metrics
 
         steps[name] = (call, compile_time, cfg.batch_size)
+        # The first step's rollout (its key as `train_step` splits it), for the real-work fractions.
+        agent = state_lib.make_agent(cfg)
+        rolled = jax.device_get(jax.jit(
+            lambda params, b, k, cfg=cfg, agent=agent, sp=p.sim_params: rollout_lib.rollout(
+                agent, params, cfg.rollout, sp, b, k, Mode.SAMPLE))(
+            p.state.params, batch(0), jax.random.split(p.state.key)[1]))
+        work[name] = real_work(cfg.rollout, p.sim_params.max_degree, rolled)
     timed = repeat({name: call for name, (call, _, _) in steps.items()}, settings)
     egp, local = settings.preset_pair
     return {
-        "rows": {name: {**timed[name], "compile": compile_time, "batch": b}
+        "rows": {name: {**timed[name], "compile": compile_time, "batch": b, "real_work": work[name]}
                  for name, (_, compile_time, b) in steps.items()},
         "egp_over_local": timed[egp]["median_s"] / timed[local]["median_s"],
     }
@@ -961,12 +975,16 @@ def format_table(results: dict) -> str:
     if "real_work" in st:
         rw = st["real_work"]
         lines.append(f"  real work: {100 * rw['active_decisions']:.1f}% of the scanned decisions belong to running "
-                     f"episodes, {100 * rw['real_node_slots']:.1f}% of the planner's node slots hold their real nodes")
+                     f"episodes, {100 * rw.get('real_node_slots_scanned', rw['real_node_slots']):.1f}% of the "
+                     f"planner's node slots hold their real nodes ({100 * rw['real_node_slots']:.1f}% at full capacity)")
     pr = results.get("presets")
     if pr:
-        lines += ["", "presets (train steps alternated in one process)   median s   compile s   batch"]
+        lines += ["", "presets (train steps alternated in one process)   median s   compile s   batch   real slots"]
         for name, r in pr["rows"].items():
-            lines.append(f"  {name:<46} {r['median_s']:8.3f}   {r['compile']['total_s']:8.1f}   {r['batch']:5d}")
+            rw = r.get("real_work")
+            slots = (f"{100 * rw['real_node_slots_scanned']:5.1f}% ({100 * rw['real_node_slots']:.1f}% at full capacity)"
+                     if rw else "")
+            lines.append(f"  {name:<46} {r['median_s']:8.3f}   {r['compile']['total_s']:8.1f}   {r['batch']:5d}   {slots}")
         lines.append(f"  EGP / local: {pr['egp_over_local']:.2f}x")
     bd = results["breakdown"]
     if bd:
