@@ -569,7 +569,7 @@ def measure_train(bench: Bench) -> dict[str, Any]:
         return call
 
     # One jitted sampled rollout (one compile) whose outputs give the route-update rounds and the real work.
-    sample = jax.jit(lambda p, b, k: rollout_lib.rollout(agent, p, cfg.rollout, sp, b, k, Mode.SAMPLE))
+    sample = sampler(agent, cfg.rollout, sp)
 
     def update_rounds(rolled) -> float:
         """Mean route-update rounds per decision (the trip count of the sampled rollout's
@@ -582,8 +582,7 @@ def measure_train(bench: Bench) -> dict[str, Any]:
     batch = bench.batch(s.train_batch)
     compiled, compile_time = compile_timed(step_fn, bench.train_state(optimizer), sp, batch)
     t = repeat({"step": chained(compiled, lambda _: batch)}, s)["step"]
-    # The first step's rollout key, as `egp_jax.training.state.train_step` splits it.
-    rolled = jax.device_get(sample(bench.params, batch, jax.random.split(bench.train_state(optimizer).key)[1]))
+    rolled = sample(bench.params, batch, first_step_key(bench.train_state(optimizer)))
     flops = count_flops(step_fn, bench.train_state(optimizer), sp, batch, while_trips=update_rounds(rolled))
     out["step"] = {"batch": s.train_batch, **t, "compile": compile_time, "memory": memory_bytes(compiled),
                    "flops": flops, "xla_cost": xla_cost(compiled), "flops_per_s": flops["total"] / t["median_s"],
@@ -601,7 +600,7 @@ def measure_train(bench: Bench) -> dict[str, Any]:
         t = repeat({"forward": lambda: fwd(bench.params, sp, batch, key)}, s)["forward"]
         out["forward"] = {"batch": s.train_batch, **t, "compile": fwd_compile,
                           "flops": count_flops(forward, bench.params, sp, batch, key,
-                                               while_trips=update_rounds(jax.device_get(sample(bench.params, batch, key))))}
+                                               while_trips=update_rounds(sample(bench.params, batch, key)))}
 
     # A full iteration as the training loop runs it: choose the episodes, assemble and transfer
     # the batch, run the step (the loop fetches the metrics only at log time).
@@ -833,9 +832,24 @@ def real_work(config: rollout_lib.RolloutConfig, max_degree: int, rolled) -> dic
             "real_node_slots_scanned": real / (active.shape[0] * scanned.sum())}
 
 
+def sampler(agent, config: rollout_lib.RolloutConfig, sim_params) -> Callable:
+    """`agent`'s sampled rollout (`Mode.SAMPLE`, as training runs it), jitted once:
+    (params, batch, key) -> its outputs on the host."""
+    rollout = jax.jit(lambda params, batch, key: rollout_lib.rollout(
+        agent, params, config, sim_params, batch, key, Mode.SAMPLE))
+    return lambda params, batch, key: jax.device_get(rollout(params, batch, key))
+
+
+def first_step_key(state) -> jax.Array:
+    """The rollout key of the first train step from `state`, as `egp_jax.training.state.train_step`
+    splits it."""
+    return jax.random.split(state.key)[1]
+
+
 class PresetStep(NamedTuple):
     """A preset's train step as `egp train --config NAME` runs it (see `preset_step`)."""
     cfg: Config
+    agent: Any
     sim_params: Any
     state: Any
     step_fn: Callable
@@ -852,9 +866,10 @@ def preset_step(name: str, data_dir: str | None = None) -> PresetStep:
     dataset = train_lib.prepare_dataset(cfg, progress=False)
     cfg = state_lib.effective_config(cfg, dataset)
     split = dataset.splits[cfg.data.train_split]
+    agent = state_lib.make_agent(cfg)
     return PresetStep(
-        cfg, dataset.sim_params, state_lib.fresh_train_state(cfg, dataset, None),
-        state_lib.make_train_step(state_lib.make_agent(cfg), cfg.rollout, cfg.optim),
+        cfg, agent, dataset.sim_params, state_lib.fresh_train_state(cfg, dataset, None),
+        state_lib.make_train_step(agent, cfg.rollout, cfg.optim),
         lambda k: split.batch(state_lib.batch_indices(cfg.seed, k, len(split), cfg.batch_size)))
 
 
@@ -875,12 +890,8 @@ def measure_presets(settings: BenchSettings) -> dict[str, Any]:
             return metrics
 
         steps[name] = (call, compile_time, cfg.batch_size)
-        # The first step's rollout (its key as `train_step` splits it), for the real-work fractions.
-        agent = state_lib.make_agent(cfg)
-        rolled = jax.device_get(jax.jit(
-            lambda params, b, k, cfg=cfg, agent=agent, sp=p.sim_params: rollout_lib.rollout(
-                agent, params, cfg.rollout, sp, b, k, Mode.SAMPLE))(
-            p.state.params, batch(0), jax.random.split(p.state.key)[1]))
+        # The first step's rollout, for the real-work fractions.
+        rolled = sampler(p.agent, cfg.rollout, p.sim_params)(p.state.params, batch(0), first_step_key(p.state))
         work[name] = real_work(cfg.rollout, p.sim_params.max_degree, rolled)
     timed = repeat({name: call for name, (call, _, _) in steps.items()}, settings)
     egp, local = settings.preset_pair
