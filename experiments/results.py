@@ -772,7 +772,7 @@ def format_report(table: Table, records: Records, summary: dict) -> str:
                         continue
                     n = min(len(rows[row.name]["seeds"]), len(rows[base]["seeds"]))
                     d = _difference(rows[row.name]["at_convergence"][split][k], rows[base]["at_convergence"][split][k], s, n)
-                    line = f"- {row.label} − baseline, {split} {c}, at convergence: {d}"
+                    line = f"- {row.label} − `{base}`, {split} {c}, at convergence: {d}"
                     if eq is not None and row.name in eq["rows"] and base in eq["rows"]:
                         d2 = _difference(eq["rows"][row.name]["metrics"][split][k], eq["rows"][base]["metrics"][split][k], s, n)
                         line += f"; at equal time: {d2}"
@@ -963,7 +963,9 @@ def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, o
     trained = [r for r in table.rows if r.trained]
     complete = all(owner_of(r)[2].get(owner_of(r)[1], s, row_fingerprint(*owner_of(r)[:2], s, data_dir)) is not None
                    for r in trained for s in range(r.seeds))
-    if trained and (measure == "always" or (measure == "auto" and complete and "step_seconds" not in records.data)):
+    # Measuring trains nothing but needs the data and the run folders, so `--report` never measures.
+    if trained and not report_only and (
+            measure == "always" or (measure == "auto" and complete and "step_seconds" not in records.data)):
         print(f"[{table.name}] measuring step times side by side", file=sys.stderr)
         runs_of = [(owner_of(r)[0], owner_of(r)[1], out / owner_of(r)[0].name / r.name / "seed0") for r in trained]
         records.data["step_seconds"] = measure_step_times(runs_of, data_dir)

@@ -126,6 +126,21 @@ def test_recorded_rows_are_not_run_again(finished, data_dir, capsys):
     assert before == after
 
 
+def test_report_only_rebuilds_the_report_without_measuring_or_training(finished, data_dir, tmp_path, capsys):
+    base, _ = finished
+    record = json.loads((base / "docs" / "tiny" / "results.json").read_text())
+    del record["step_seconds"]  # a complete table whose step times were never measured
+    (tmp_path / "docs" / "tiny").mkdir(parents=True)
+    (tmp_path / "docs" / "tiny" / "results.json").write_text(json.dumps(record))
+    # Without `report_only` this call would measure the step times (the table is complete).
+    results.run_table(results.get_table("tiny"), out=tmp_path / "runs", record=tmp_path / "docs",
+                      data_dir=str(data_dir), progress=False, report_only=True)
+    assert "measuring step times" not in capsys.readouterr().err
+    assert "step_seconds" not in json.loads((tmp_path / "docs" / "tiny" / "results.json").read_text())
+    assert "At convergence" in (tmp_path / "docs" / "tiny" / "table.md").read_text()
+    assert not (tmp_path / "runs" / "tiny" / "tiny").exists()
+
+
 def test_a_table_killed_mid_row_resumes_to_the_same_result(finished, data_dir, tmp_path):
     """SIGKILL while the trained row saves its last checkpoint; the next call resumes the run
     from the checkpoint before and records what the uninterrupted table recorded."""
