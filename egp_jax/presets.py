@@ -133,7 +133,10 @@ def _ablations(base: Config) -> dict[str, Config]:
         f"{n}_pool_proxies": replace(_planner(base, pool_norm=PoolNorm.PROXIES), name=f"{n}_pool_proxies"),
         f"{n}_graphdim_x3": replace(_planner(base, plan_dim=3 * p.plan_dim), name=f"{n}_graphdim_x3"),
         f"{n}_full_graph": replace(_planner(base, full_graph=True), name=f"{n}_full_graph"),
-        **{f"{n}_topk{k}": replace(base, name=f"{n}_topk{k}", rollout=replace(base.rollout, top_k=k))
+        # Top-K below the degree: the local logits that rank candidates are trained (weight 1,
+        # what `ranker_loss=None` picks there too; explicit, so that these runs' fingerprints
+        # differ from the runs recorded before the ranker had a loss).
+        **{f"{n}_topk{k}": replace(base, name=f"{n}_topk{k}", rollout=replace(base.rollout, top_k=k, ranker_loss=1.0))
            for k in (3, 4, 5, 10)},
         f"{n}_sup_shortest": replace(
             base, name=f"{n}_sup_shortest", rollout=replace(base.rollout, supervision=Supervision.SHORTEST)

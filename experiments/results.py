@@ -292,7 +292,7 @@ FINGERPRINT_SKIP = (
 )
 # Config fields added after rows were recorded, with the value every earlier run had: at that
 # value a field is left out of the fingerprint, so that adding a field keeps the records valid.
-FINGERPRINT_LATER_FIELDS = {"rollout.max_jump_hops": None}
+FINGERPRINT_LATER_FIELDS = {"rollout.max_jump_hops": None, "rollout.ranker_loss": None}
 
 
 def fingerprint(cfg: Config) -> str:
@@ -508,7 +508,10 @@ def decision_summary(result: evaluate.SplitResult) -> dict[str, float]:
         "sr_with_jump": float(success[jumped].mean()) if jumped.any() else None,
         "sr_without_jump": float(success[~jumped].mean()) if (~jumped).any() else None,
         "graph_overflows": int(np.sum(per["graph_overflow"])),
-    }
+    } | ({} if "ranker_targets" not in per else {
+        # Decisions whose reference neighbour (the local baseline's target) top-K left out.
+        "ranker_dropped_share": float(np.sum(per["ranker_dropped"]) / max(np.sum(per["ranker_targets"]), 1)),
+    })
 
 
 def run_trained_seed(table: Table, row: Row, seed: int, out_dir: pathlib.Path, data_dir: str | None,

@@ -9,6 +9,7 @@ import pytest
 from egp_jax.agent import rollout as rollout_lib
 from egp_jax.agent.networks import PolicyKind
 from egp_jax.agent.rollout import Mode
+from egp_jax.agent.supervision import Supervision
 from tests.rollout_cases import BATCH, CONFIG, make_case
 
 
@@ -71,20 +72,65 @@ def test_local_agent_moves_one_hop_per_decision(rolled):
 
 
 def test_gradients_finite_and_reach_parameters(rolled):
-    policy, _, sim_params, agent, params, batch, _ = rolled
-    loss_fn = lambda p: rollout_lib.imitation_loss(
-        rollout_lib.rollout(agent, p, CONFIG, sim_params, batch, jax.random.key(7), Mode.SAMPLE)
-    )
-    grads = jax.jit(jax.grad(loss_fn))(params)
+    """Every parameter receives gradient but those the agent's loss cannot reach: the local
+    agent has no planner in its loss. EGP is trained here with K = 2 below the grid's degree 4,
+    so its local logits, which rank candidates for top-K, get the ranker's loss too (with K = 16
+    the ranking decides nothing and they get none: `RolloutConfig.ranker_loss`); the ranker's
+    targets are checked on the same rollout (`_check_ranker`), to compile it once."""
+    policy, world, sim_params, agent, params, batch, _ = rolled
+    config = CONFIG
+    if policy is PolicyKind.EGP:
+        assert sim_params.max_degree > 2
+        assert jax.eval_shape(lambda p: rollout_lib.rollout(
+            agent, p, CONFIG, sim_params, batch, jax.random.key(7), Mode.SAMPLE), params).ranker is None
+        config = dataclasses.replace(CONFIG, top_k=2, supervision=Supervision.SHORTEST)
+
+    def loss_fn(p):
+        out = rollout_lib.rollout(agent, p, config, sim_params, batch, jax.random.key(7), Mode.SAMPLE)
+        return rollout_lib.imitation_loss(out), out
+
+    (_, out), grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(params)
     chex.assert_tree_all_finite(grads)
     dead = []
     for path, g in jax.tree_util.tree_leaves_with_path(grads):
         if not np.any(np.asarray(g) != 0):
             dead.append(jax.tree_util.keystr(path))
-    # EGP's local logits only rank candidates for top-K (no loss on them); the local agent has
-    # no planner in its loss. Everything else must receive gradient.
-    allowed = ("action_query", "'stop'") if policy is PolicyKind.EGP else ("planner", "embedder")
+    allowed = () if policy is PolicyKind.EGP else ("planner", "embedder")
     assert all(any(a in d for a in allowed) for d in dead), dead
+    if policy is PolicyKind.EGP:
+        _check_ranker(world, sim_params, batch, config, jax.device_get(out))
+    else:
+        assert out.ranker is None
+
+
+def _check_ranker(world, sim_params, batch, config, out):
+    """The ranker's records of a shortest-path-supervised EGP rollout with K below the degree:
+    at each active decision the target is STOP at the goal, else a neighbour minimising its edge
+    plus its true distance to the goal (recomputed here from the world tables)."""
+    d = sim_params.max_degree
+    assert out.ranker.logits.shape == (BATCH, config.max_decisions, d + 1)
+    hit = np.take_along_axis(out.ranker.action_mask, out.ranker.target[..., None], -1)[..., 0]
+    assert hit[out.active].all()  # every active decision's target is a real candidate or STOP
+    assert not out.ranker.action_mask[~out.active].any()
+    checked = dropped = 0
+    for b in range(BATCH):
+        s, goal = int(batch.scan[b]), int(batch.goal[b])
+        position = 0  # index into the trajectory of the decision's viewpoint
+        for t in np.flatnonzero(out.active[b]):
+            here = int(out.trajectory.viewpoint[b, position])
+            target = int(out.ranker.target[b, t])
+            if here == goal:
+                assert target == d and out.ranker.in_graph[b, t]
+            else:
+                nbrs, real = world.neighbors[s, here], world.neighbor_mask[s, here]
+                cost = np.where(real, world.distances[s, here, nbrs] + world.distances[s, nbrs, goal], np.inf)
+                assert target < d and real[target]
+                np.testing.assert_allclose(cost[target], cost.min(), rtol=1e-5)
+                dropped += int(not out.ranker.in_graph[b, t])
+            checked += 1
+            position += int(out.route_hops[b, t])
+    assert checked >= BATCH
+    assert dropped > 0  # untrained, K = 2 of 4 does leave the target out at times (what the loss is for)
 
 
 def test_rollout_traces_once_and_argmax_is_deterministic():
@@ -136,3 +182,18 @@ def test_max_jump_hops_cuts_the_global_actions_to_neighbours():
         assert bool(hops.max() > 1) is jumps, hops
     out = jax.device_get(fn(params, batch, jax.random.key(0)))
     assert np.all(out.route_hops <= 1) and np.all(out.num_invalid_steps == 0)
+
+
+# --- The top-K ranker (`RolloutConfig.ranker_loss`) ------------------------------------------------
+
+def test_ranker_weight_is_on_exactly_when_top_k_can_drop_a_candidate():
+    egp, local = PolicyKind.EGP, PolicyKind.LOCAL
+    assert CONFIG.ranker_weight(egp, max_degree=4) == 0.0  # top_k 16 keeps every candidate
+    low = dataclasses.replace(CONFIG, top_k=3)
+    assert low.ranker_weight(egp, max_degree=4) == 1.0
+    assert low.ranker_weight(egp, max_degree=3) == 0.0
+    assert low.ranker_weight(local, max_degree=4) == 0.0  # its policy loss already trains these logits
+    assert dataclasses.replace(low, ranker_loss=0.0).ranker_weight(egp, 4) == 0.0
+    assert dataclasses.replace(CONFIG, ranker_loss=0.5).ranker_weight(egp, 4) == 0.5
+    with pytest.raises(ValueError, match="ranker_loss"):
+        dataclasses.replace(low, ranker_loss=-1.0).ranker_weight(egp, 4)

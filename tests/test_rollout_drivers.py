@@ -88,19 +88,22 @@ def test_batch_route_updates_give_the_scanned_rollout_and_its_gradient():
 
 @pytest.mark.parametrize("policy", [PolicyKind.EGP, PolicyKind.LOCAL], ids=["egp", "local"])
 def test_streamed_rollout_equals_the_batched_one(policy):
-    """Continuous batching through fewer slots than episodes changes no output of any episode."""
-    _, sim_params, agent, _, batch = make_case(policy)
+    """Continuous batching through fewer slots than episodes changes no output of any episode
+    (EGP with K = 2 below the grid's degree, so that the top-K ranker's records ride along)."""
+    config = dataclasses.replace(CONFIG, top_k=2) if policy is PolicyKind.EGP else CONFIG
+    _, sim_params, agent, _, batch = make_case(policy, config)
     seed = {PolicyKind.EGP: 3, PolicyKind.LOCAL: 2}[policy]  # episodes of different lengths
-    params = rollout_lib.init_params(agent, CONFIG, sim_params, jax.tree.map(lambda x: x[0], batch), jax.random.key(seed))
+    params = rollout_lib.init_params(agent, config, sim_params, jax.tree.map(lambda x: x[0], batch), jax.random.key(seed))
     params = jax.tree.map(lambda x: 3.0 * x, params)
     key = jax.random.key(7)
     full = jax.device_get(jax.jit(
-        lambda p: rollout_lib.rollout(agent, p, CONFIG, sim_params, batch, key, Mode.ARGMAX))(params))
+        lambda p: rollout_lib.rollout(agent, p, config, sim_params, batch, key, Mode.ARGMAX))(params))
+    assert (full.ranker is not None) is (policy is PolicyKind.EGP)
     lengths = full.active.sum(1)
     assert lengths.min() < lengths.max(), "equal lengths: no slot would be refilled out of order"
     for slots in (1, 2, 4, BATCH + 3):
         streamed = jax.device_get(jax.jit(
-            lambda p: rollout_lib.rollout_stream(agent, p, CONFIG, sim_params, batch, key, slots))(params))
+            lambda p: rollout_lib.rollout_stream(agent, p, config, sim_params, batch, key, slots))(params))
         for path, a in jax.tree_util.tree_leaves_with_path(streamed):
             b = full
             for k in path:

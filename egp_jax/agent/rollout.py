@@ -34,8 +34,10 @@ from egp_jax.agent.step import (
     decision_step,
     encode_batch,
     exits_early,
+    RankerRecord,
     inactive_record,
     init_params,
+    ranker_template,
     select,
     start_episode,
     update_decoder,
@@ -48,8 +50,8 @@ from egp_jax.planning.graph import PlannerGraph
 from egp_jax.planning.masking import LARGE_NEGATIVE, masked_log_softmax
 
 __all__ = [
-    "Mode", "RolloutConfig", "RolloutOutput", "imitation_loss", "init_params", "rollout", "rollout_episode",
-    "rollout_stream",
+    "Mode", "RankerRecord", "RolloutConfig", "RolloutOutput", "imitation_loss", "init_params", "ranker_loss",
+    "rollout", "rollout_episode", "rollout_stream",
 ]
 
 Params = Any
@@ -73,12 +75,13 @@ class RolloutOutput:
     num_dropped: jax.Array  # [B] int32 graph nodes/edges that did not fit
     stopped: jax.Array  # [B] bool ended by STOP (not by running out of decisions)
     num_invalid_steps: jax.Array  # [B] int32 simulator steps refused (must be 0)
+    ranker: RankerRecord | None = None  # fields [B, T, ...]: the top-K ranker's scores and targets, where recorded
 
 
 def _fill_after_end(records: DecisionRecord, num_steps: jax.Array, graph: PlannerGraph) -> DecisionRecord:
     """Records [T, ...] of one episode with every decision from `num_steps` on replaced by the
     `inactive_record` of its final graph."""
-    after = inactive_record(graph)
+    after = inactive_record(graph, jax.tree.map(lambda r: r[0], records.ranker))
     ran = jnp.arange(records.active.shape[0]) < num_steps
     return jax.tree.map(lambda r, a: jnp.where(ran.reshape((-1,) + (1,) * a.ndim), r, a[None]), records, after)
 
@@ -108,7 +111,8 @@ def rollout_episode(
         return step + 1, c, jax.tree.map(lambda buf, r: buf.at[step].set(r), records, record)
 
     empty = jax.tree.map(
-        lambda x: jnp.zeros((config.max_decisions, *x.shape), x.dtype), inactive_record(carry.graph)
+        lambda x: jnp.zeros((config.max_decisions, *x.shape), x.dtype),
+        inactive_record(carry.graph, ranker_template(agent, config, sim_params)),
     )
     num_steps, carry, records = jax.lax.while_loop(
         lambda state: (state[0] < config.max_decisions) & ~state[1].sim_state.ended, body, (0, carry, empty)
@@ -259,6 +263,7 @@ def _output(carry: EpisodeCarry, records: DecisionRecord) -> RolloutOutput:
         num_nodes=records.num_nodes, route_hops=records.route_hops, action_added=records.action_added,
         graph_overflow=carry.graph.overflow, num_dropped=carry.graph.num_dropped,
         stopped=jnp.any(records.stop, axis=1), num_invalid_steps=carry.sim_state.num_invalid_steps,
+        ranker=records.ranker,
     )
 
 
@@ -340,7 +345,7 @@ def rollout_stream(
 
     first = jnp.arange(width, dtype=jnp.int32)
     carry = start(first)
-    empty_record = inactive_record(take(carry.graph, 0))
+    empty_record = inactive_record(take(carry.graph, 0), ranker_template(agent, config, sim_params))
     state = _Stream(
         carry=carry, episode=first, step=jnp.zeros((width,), jnp.int32), live=jnp.ones((width,), bool),
         next_episode=jnp.int32(width),
@@ -357,9 +362,27 @@ def _unkeyed(carry: EpisodeCarry) -> EpisodeCarry:
     return carry._replace(key=None)
 
 
-def imitation_loss(output: RolloutOutput) -> jax.Array:
-    """[] mean cross-entropy of the policy against the targets over active decisions."""
-    logp = masked_log_softmax(output.logits, output.action_mask)  # [B, T, N]
-    picked = jnp.take_along_axis(logp, output.target[..., None], axis=-1)[..., 0]
-    weight = output.active.astype(jnp.float32)
+def _cross_entropy(logits: jax.Array, mask: jax.Array, target: jax.Array, active: jax.Array) -> jax.Array:
+    logp = masked_log_softmax(logits, mask)  # [B, T, N]
+    picked = jnp.take_along_axis(logp, target[..., None], axis=-1)[..., 0]
+    weight = active.astype(jnp.float32)
     return -jnp.sum(picked * weight) / jnp.maximum(jnp.sum(weight), 1.0)
+
+
+def ranker_loss(output: RolloutOutput) -> jax.Array:
+    """[] mean cross-entropy of the top-K ranker (the local logits) against the local
+    baseline's targets over active decisions; 0 where the rollout recorded no ranker."""
+    if output.ranker is None:
+        return jnp.zeros((), jnp.float32)
+    r = output.ranker
+    return _cross_entropy(r.logits, r.action_mask, r.target, output.active)
+
+
+def imitation_loss(output: RolloutOutput, ranker_weight: float = 1.0) -> jax.Array:
+    """[] the training objective: mean cross-entropy of the policy against the targets over
+    active decisions, plus `ranker_weight` times `ranker_loss` where the rollout recorded a
+    ranker (an EGP agent whose top-K drops candidates; `RolloutConfig.ranker_loss`)."""
+    loss = _cross_entropy(output.logits, output.action_mask, output.target, output.active)
+    if output.ranker is not None:
+        loss = loss + ranker_weight * ranker_loss(output)
+    return loss

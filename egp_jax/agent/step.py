@@ -81,6 +81,14 @@ class RolloutConfig:
     the known graph, plus STOP: 1 takes graph jumps away from a trained EGP agent at test time
     (a diagnostic of what its jumps are worth); training leaves it None.
 
+    `ranker_loss` weighs a second cross-entropy, on the base agent's local logits, for an EGP
+    agent: those logits rank the candidates of top-K expansion (`grow_graph`), and the planner's
+    loss never reaches them. The target is the local baseline's: the same `supervision` rule,
+    restricted to the current viewpoint's candidates and STOP (`ranker_record`). None (the
+    default) trains the ranking exactly when it decides something, i.e. when `top_k` is below the
+    world's largest degree (weight 1.0; 0.0 otherwise: with every candidate kept the ranking
+    changes nothing). The local agent's loss already is this one; it never adds the term.
+
     `remat_decisions` rematerialises each sampled decision in the backward pass
     (`jax.checkpoint`): reverse mode then keeps a decision's inputs only, not its intermediates,
     and recomputes it, trading step time for memory where memory bounds the batch (a GPU);
@@ -99,6 +107,18 @@ class RolloutConfig:
     remat_decisions: bool = False
     capacity_chunks: int = 1
     max_jump_hops: int | None = None
+    ranker_loss: float | None = None
+
+    def ranker_weight(self, policy: PolicyKind, max_degree: int) -> float:
+        """The weight of the top-K ranker's loss for `policy` in a world of degree `max_degree`
+        (see `ranker_loss`); 0.0: the rollout records no `RankerRecord`."""
+        if policy is not PolicyKind.EGP:
+            return 0.0
+        if self.ranker_loss is not None:
+            if not self.ranker_loss >= 0.0:
+                raise ValueError(f"rollout.ranker_loss must be >= 0 (or null: automatic), got {self.ranker_loss}")
+            return float(self.ranker_loss)
+        return 1.0 if self.top_k < max_degree else 0.0
 
     def decision_chunks(self, max_degree: int) -> list[tuple[int, int, int, int]]:
         """The sampled rollout's decisions in `capacity_chunks` groups, each scanned with the
@@ -142,6 +162,17 @@ class RolloutConfig:
 
 
 @struct.dataclass
+class RankerRecord:
+    """The base agent's local scores at one decision and their target (unbatched), what trains
+    an EGP agent's top-K ranking (`RolloutConfig.ranker_loss`). D candidates, then STOP."""
+
+    logits: jax.Array  # [D + 1] float32 local logits, then the STOP logit; LARGE_NEGATIVE off the mask
+    action_mask: jax.Array  # [D + 1] bool real candidates, and STOP
+    target: jax.Array  # [] int32 index of the local baseline's target (D: STOP)
+    in_graph: jax.Array  # [] bool the target has a node slot after the expansion (STOP: True)
+
+
+@struct.dataclass
 class DecisionRecord:
     """What one decision emits (unbatched); stacked over decisions by the scan."""
 
@@ -154,6 +185,7 @@ class DecisionRecord:
     num_nodes: jax.Array  # [] int32 graph nodes after expansion
     route_hops: jax.Array  # [] int32 hops walked for this action
     action_added: jax.Array  # [] int32 decision at which the chosen node entered the graph (earlier: a backtrack)
+    ranker: RankerRecord | None = None  # where `RolloutConfig.ranker_weight` > 0
 
 
 class EpisodeCarry(NamedTuple):
@@ -390,6 +422,46 @@ def supervision_target(ctx: Context, carry: EpisodeCarry, graph: PlannerGraph, a
     return jnp.where(ctx.episode.has_reference, supervision.target(ctx.config.supervision, inputs), graph.current)
 
 
+def records_ranker(ctx: Context) -> bool:
+    """Whether this rollout records a `RankerRecord` at each decision (a static choice)."""
+    return ctx.config.ranker_weight(ctx.agent.config.policy, ctx.sim_params.max_degree) > 0.0
+
+
+def ranker_template(agent: Agent, config: RolloutConfig, sim_params: SimParams) -> RankerRecord | None:
+    """A blank `RankerRecord` of the rollout's shapes, or None where it records none (for the
+    drivers' record buffers: `inactive_record(graph, ranker_template(...))`)."""
+    if config.ranker_weight(agent.config.policy, sim_params.max_degree) <= 0.0:
+        return None
+    size = sim_params.max_degree + 1
+    return RankerRecord(logits=jnp.zeros((size,)), action_mask=jnp.zeros((size,), bool), target=jnp.int32(0),
+                        in_graph=jnp.zeros((), bool))
+
+
+def ranker_record(ctx: Context, carry: EpisodeCarry, seen: Perception, graph: PlannerGraph) -> RankerRecord:
+    """The local logits and the local baseline's target over the current viewpoint's candidates
+    and STOP: the same `config.supervision` rule as the policy's, scoring each candidate by its
+    one-hop move (a neighbour's shortest route), so that the top-K ranking learns which
+    neighbours lead along the reference even when the planner's target lies further away.
+    `graph` is the graph after this decision's expansion (whether the target made it in)."""
+    obs, out = seen.obs, seen.out
+    d = obs.candidates.shape[0]
+    here = carry.sim_state.viewpoint
+    mask = jnp.concatenate([obs.candidate_mask, jnp.ones((1,), bool)])
+    viewpoint = jnp.where(mask, jnp.concatenate([obs.candidates, here[None]]), here)
+    moves = mask & (jnp.arange(d + 1) < d)
+    inputs = TargetInputs(
+        action_mask=mask, current=jnp.int32(d), node_viewpoint=viewpoint,
+        route_distance=jnp.where(moves, jnp.concatenate([obs.candidate_distance, jnp.zeros((1,))]), 0.0),
+        route_viewpoints=viewpoint[:, None], route_mask=moves[:, None],
+        distances=ctx.sim_params.distances[carry.sim_state.scan], path=ctx.episode.path,
+        path_mask=ctx.episode.path_mask, goal=ctx.episode.goal, dtw_row=carry.dtw_row,
+    )
+    target = jnp.where(ctx.episode.has_reference, supervision.target(ctx.config.supervision, inputs), d)
+    logits = jnp.where(mask, jnp.concatenate([out.local_logits, out.stop_logit[None]]), LARGE_NEGATIVE)
+    _, found = graph_lib.find_slot(graph, viewpoint[target])
+    return RankerRecord(logits=logits, action_mask=mask, target=target.astype(jnp.int32), in_graph=found | (target == d))
+
+
 def choose_action(ctx: Context, logits: jax.Array, key: jax.Array) -> jax.Array:
     """Phase 5, the choice: [] int32, sampled (`Mode.SAMPLE`) or the argmax.
 
@@ -438,8 +510,9 @@ def decide(ctx: Context, carry: EpisodeCarry, step: jax.Array) -> tuple[EpisodeC
         stop=stop & active, num_nodes=jnp.sum(graph.node_mask.astype(jnp.int32)),
         route_hops=jnp.where(stop | ~active, 0, jnp.sum(route_masks[action].astype(jnp.int32))),
         action_added=graph.step_added[action],
+        ranker=ranker_record(ctx, carry, seen, graph) if records_ranker(ctx) else None,
     )
-    record = select(active, record, inactive_record(carry.graph))
+    record = select(active, record, inactive_record(carry.graph, record.ranker))
     return select(active, new, carry._replace(key=key)), record, pending
 
 
@@ -449,14 +522,19 @@ def decision_step(ctx: Context, carry: EpisodeCarry, step: jax.Array) -> tuple[E
     return carry._replace(decoder=update_along_route(ctx, carry.decoder, pending, step)), record
 
 
-def inactive_record(graph: PlannerGraph) -> DecisionRecord:
-    """What a decision after the episode ended records: no valid action, nothing walked."""
+def inactive_record(graph: PlannerGraph, ranker: RankerRecord | None = None) -> DecisionRecord:
+    """What a decision after the episode ended records: no valid action, nothing walked; with
+    `ranker` (any record of the rollout's, for its shapes) a blank `RankerRecord` too."""
     n = graph.max_nodes
+    if ranker is not None:
+        size = ranker.action_mask.shape[-1]
+        ranker = RankerRecord(logits=jnp.full((size,), LARGE_NEGATIVE), action_mask=jnp.zeros((size,), bool),
+                              target=jnp.int32(size - 1), in_graph=jnp.ones((), bool))
     return DecisionRecord(
         logits=jnp.full((n,), LARGE_NEGATIVE), action_mask=jnp.zeros((n,), bool), action=graph.current,
         target=graph.current, active=jnp.zeros((), bool), stop=jnp.zeros((), bool),
         num_nodes=jnp.sum(graph.node_mask.astype(jnp.int32)), route_hops=jnp.zeros((), jnp.int32),
-        action_added=graph.step_added[graph.current],
+        action_added=graph.step_added[graph.current], ranker=ranker,
     )
 
 

@@ -229,7 +229,10 @@ def decision_statistics(out: rollout.RolloutOutput) -> dict[str, jax.Array]:
     `moves`: decisions that did not STOP; `jumps`: moves of more than one hop (a graph jump to
     a node not adjacent to the agent); `backtracks`: moves to a node that entered the graph at
     an earlier decision (an option passed up before, or, for the local agent, a visited
-    neighbour); `jumped`: the episode made at least one jump.
+    neighbour); `jumped`: the episode made at least one jump. Where the rollout trains a top-K
+    ranker (`RolloutConfig.ranker_loss`), also `ranker_targets`: decisions whose one-hop
+    (local baseline's) target is a neighbour, and `ranker_dropped`: those whose target neighbour
+    the expansion left out of the graph.
     """
     moves = out.active & ~out.stop
     steps = jnp.arange(out.active.shape[1], dtype=jnp.int32)[None, :]
@@ -238,7 +241,10 @@ def decision_statistics(out: rollout.RolloutOutput) -> dict[str, jax.Array]:
     return {
         "moves": count(moves), "jumps": count(jumps), "backtracks": count(moves & (out.action_added < steps)),
         "jumped": jnp.any(jumps, axis=1),
-    }
+    } | ({} if out.ranker is None else {
+        "ranker_targets": count(out.active & (out.ranker.target < out.ranker.logits.shape[-1] - 1)),
+        "ranker_dropped": count(out.active & ~out.ranker.in_graph),
+    })
 
 
 @functools.lru_cache(maxsize=None)
@@ -267,8 +273,8 @@ def model_rollout_fn(agent: Agent, rollout_config: RolloutConfig, params: Any, n
     """A trained agent's greedy (`Mode.ARGMAX`) rollout as a `RolloutFn` for `evaluate_split`.
 
     Its statistics: `graph_overflow`, `stopped` and `jumped` (counted), `invalid_steps`,
-    `decisions`, `graph_nodes`, `moves`, `jumps` and `backtracks` (averaged) per episode
-    (`decision_statistics`). `params` are traced, not compiled in. With
+    `decisions`, `graph_nodes`, `moves`, `jumps` and `backtracks` (averaged) per episode, and
+    the top-K ranker's counts where it has one (`decision_statistics`). `params` are traced, not compiled in. With
     `num_slots`, each batch is streamed through that many slots (`rollout.rollout_stream`: the
     same results, less work when episodes end at different decisions; see `stream_slots`).
     """

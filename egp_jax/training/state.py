@@ -3,7 +3,8 @@
 Training follows the paper (section 3, "Supervising imitation learning" and "Training
 objective") and docs/design.md: student forcing (actions sampled from the policy, `Mode.SAMPLE`),
 cross-entropy of the policy against the supervision target chosen inside the rollout
-(`config.rollout.supervision`), masked after each episode ends (`rollout.imitation_loss`), and
+(`config.rollout.supervision`), masked after each episode ends (`rollout.imitation_loss`; an EGP
+agent whose top-K drops candidates also trains that ranking, `RolloutConfig.ranker_loss`), and
 Adam after gradient clipping by global norm. The whole step (rollout, targets, loss, gradient,
 update) is one jitted function, `train_step`; the local baseline agent trains through the same
 step.
@@ -57,6 +58,7 @@ class StepMetrics:
     decisions_per_episode: jax.Array  # [] float32 mean active decisions
     num_graph_overflow: jax.Array  # [] int32 episodes whose graph dropped a node or edge
     num_invalid_steps: jax.Array  # [] int32 simulator steps refused (must stay 0)
+    ranker_loss: jax.Array  # [] float32 the top-K ranker's cross-entropy (0 where it is not trained)
 
 
 def make_agent(cfg: Config) -> Agent:
@@ -138,7 +140,8 @@ def train_step(
 
     def loss_fn(params):
         out = rollout.rollout(agent, params, rollout_config, sim_params, batch, rollout_key, Mode.SAMPLE)
-        return rollout.imitation_loss(out), out
+        weight = rollout_config.ranker_weight(agent.config.policy, sim_params.max_degree)
+        return rollout.imitation_loss(out, weight), out
 
     (loss, out), grads = jax.value_and_grad(loss_fn, has_aux=True)(train_state.params)
     updates, opt_state = optimizer.update(grads, train_state.opt_state, train_state.params)
@@ -152,6 +155,7 @@ def train_step(
         decisions_per_episode=jnp.mean(jnp.sum(active, axis=1)),
         num_graph_overflow=jnp.sum(out.graph_overflow.astype(jnp.int32)),
         num_invalid_steps=jnp.sum(out.num_invalid_steps),
+        ranker_loss=rollout.ranker_loss(out),
     )
     new_state = TrainState(step=train_state.step + 1, params=params, opt_state=opt_state, key=key)
     return new_state, metrics
