@@ -370,8 +370,10 @@ class Records:
             mine = self.data["seeds"].get(key)
             if mine is None or _stamp(rec) > _stamp(mine):
                 self.data["seeds"][key] = rec
+        for key, rec in loaded.get("superseded", {}).items():
+            self.data.setdefault("superseded", {}).setdefault(key, rec)
         for key, value in loaded.items():
-            if key not in ("seeds", "summary") and key not in self.data:
+            if key not in ("seeds", "summary", "superseded") and key not in self.data:
                 self.data[key] = value
 
     def get(self, row: Row, seed: int, fp: str | None) -> dict | None:
@@ -380,8 +382,31 @@ class Records:
             return None
         return rec
 
+    def current(self, row: Row) -> list[dict]:
+        """The row's seed records made by its current config, in seed order. A record whose
+        fingerprint differs was made before the row's config changed: it is superseded, never
+        reported or counted, and the runner trains that seed again; the new record moves it to
+        `superseded` ("<row>/seed<s>@<finished>"), so that the file keeps it."""
+        out = []
+        for seed in range(row.seeds):
+            rec = self.data["seeds"].get(f"{row.name}/seed{seed}")
+            if rec is not None and rec.get("fingerprint") == row_fingerprint(self.table, row, seed, None):
+                out.append(rec)
+        return out
+
+    def superseded(self) -> list[str]:
+        """Keys of the seed records that `current` leaves out, and of those moved aside."""
+        kept = {f"{r['row']}/seed{r['seed']}" for row in self.table.rows for r in self.current(row)}
+        aside = self.data.get("superseded", {})
+        stale = [k for k, rec in self.data["seeds"].items() if k not in kept and f"{k}@{_stamp(rec)}" not in aside]
+        return sorted(stale + list(aside))
+
     def put(self, row: Row, seed: int, record: dict) -> None:
-        self.data["seeds"][f"{row.name}/seed{seed}"] = record
+        key = f"{row.name}/seed{seed}"
+        old = self.data["seeds"].get(key)
+        if old is not None and old.get("fingerprint") != record.get("fingerprint"):
+            self.data.setdefault("superseded", {})[f"{key}@{_stamp(old)}"] = old
+        self.data["seeds"][key] = record
         self.save()
 
     def save(self) -> None:
@@ -667,8 +692,7 @@ def summarize(table: Table, records: Records) -> dict:
     step_s = records.data.get("step_seconds", {}).get("rows", {})
     rows_out: dict[str, Any] = {}
     for row in table.rows:
-        seeds = [records.data["seeds"].get(f"{row.name}/seed{s}") for s in range(row.seeds)]
-        seeds = [r for r in seeds if r is not None]
+        seeds = records.current(row)
         rows_out[row.name] = {"label": row.label, "seeds": [r["seed"] for r in seeds], "complete": len(seeds) == row.seeds}
         if not seeds:
             continue
@@ -698,8 +722,7 @@ def summarize(table: Table, records: Records) -> dict:
         equal = {"budget_seconds": budget_s, "rows": {}}
         for r in trained:
             max_step = budget_s / rows_out[r.name]["step_seconds"]
-            picks = [best_evaluation(rec["curve"], max_step, table.score_split) for rec in
-                     (records.data["seeds"][f"{r.name}/seed{s}"] for s in range(r.seeds))]
+            picks = [best_evaluation(rec["curve"], max_step, table.score_split) for rec in records.current(r)]
             equal["rows"][r.name] = {
                 "max_step": max_step, "steps": [p["step"] for p in picks],
                 "metrics": _metric_stats(picks, table.splits, lambda p, split: p["eval"][split]),
@@ -816,10 +839,16 @@ def format_report(table: Table, records: Records, summary: dict) -> str:
         per = ", ".join(f"{n} {v['median_s']:.3f} s" for n, v in step_s["rows"].items())
         lines.append(f"Step times (median, side by side, {step_s['measured']}, {step_s['machine']['cpu']}, "
                      f"{step_s['machine']['cores']} cores): {per}.")
-    machines = sorted({(r["machine"]["cpu"], r["machine"]["cores"]) for r in records.data["seeds"].values()})
-    dates = sorted(r["finished"][:10] for r in records.data["seeds"].values())
+    reported = [r for row in table.rows for r in records.current(row)]
+    machines = sorted({(r["machine"]["cpu"], r["machine"]["cores"]) for r in reported})
+    dates = sorted(r["finished"][:10] for r in reported)
     if dates:
         lines.append(f"Runs finished {dates[0]} to {dates[-1]} on " + "; ".join(f"{c} ({n} cores)" for c, n in machines) + ".")
+    old = records.superseded()
+    if old:
+        lines.append("")
+        lines.append("Superseded (made before their row's config changed; kept in `results.json`, not reported): "
+                     + ", ".join(f"`{k}`" for k in old) + ".")
     return "\n".join(lines) + "\n"
 
 
@@ -834,7 +863,7 @@ def plot_table(table: Table, records: Records, summary: dict, out_path: pathlib.
     width = 0.8 / max(len(table.rows), 1)
     for ax, split in zip(axes[0], table.splits):
         for i, row in enumerate(table.rows):
-            seeds = [r for k, r in records.data["seeds"].items() if k.startswith(row.name + "/")]
+            seeds = records.current(row)
             for j, key in enumerate(("success_rate", "spl")):
                 vals = [100 * r["eval"][split]["metrics"][key] for r in seeds if split in r["eval"]]
                 if not vals:
@@ -867,7 +896,7 @@ def plot_curves(table: Table, records: Records, summary: dict, out_path: pathlib
         if not row.trained:
             continue
         step_s = summary["rows"][row.name].get("step_seconds")
-        for k, rec in sorted((k, r) for k, r in records.data["seeds"].items() if k.startswith(row.name + "/")):
+        for rec in records.current(row):
             steps = np.array([p["step"] for p in rec["curve"]])
             spl = np.array([100 * p["eval"][table.score_split]["spl"] for p in rec["curve"]])
             label = row.label if rec["seed"] == 0 else None
@@ -879,7 +908,8 @@ def plot_curves(table: Table, records: Records, summary: dict, out_path: pathlib
     for ax in (ax_it, ax_t):
         ax.set_ylabel(f"{table.score_split} SPL, %")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:  # no trained seed reported yet: no legend
+            ax.legend(fontsize=7)
     fig.suptitle(f"{table.name}: learning curves, one line per seed", fontsize=10)
     fig.tight_layout()
     fig.savefig(out_path, dpi=100)

@@ -141,6 +141,32 @@ def test_report_only_rebuilds_the_report_without_measuring_or_training(finished,
     assert not (tmp_path / "runs" / "tiny" / "tiny").exists()
 
 
+def test_a_record_made_by_an_older_config_is_superseded_not_reported(finished, data_dir, tmp_path):
+    """A seed record whose fingerprint is not its row's current one (the row's config changed
+    after it was made) is neither counted nor drawn; the report names it, and the seed's new
+    record moves it aside in `results.json` rather than dropping it."""
+    base, _ = finished
+    record = json.loads((base / "docs" / "tiny" / "results.json").read_text())
+    record["seeds"]["tiny/seed0"]["fingerprint"] = "made-by-an-old-config"
+    (tmp_path / "docs" / "tiny").mkdir(parents=True)
+    (tmp_path / "docs" / "tiny" / "results.json").write_text(json.dumps(record))
+    summary = results.run_table(results.get_table("tiny"), out=tmp_path / "runs", record=tmp_path / "docs",
+                                data_dir=str(data_dir), progress=False, report_only=True)
+    assert summary["rows"]["tiny"]["seeds"] == [] and summary["rows"]["random"]["seeds"] == [0]
+    assert "Superseded" in (tmp_path / "docs" / "tiny" / "table.md").read_text()
+
+    table = results.get_table("tiny")
+    records = results.Records(table, [tmp_path / "docs" / "tiny" / "results.json"])
+    old = records.data["seeds"]["tiny/seed0"]
+    fresh = dict(old, fingerprint=results.row_fingerprint(table, table.row("tiny"), 0, None), finished="2100-01-01")
+    records.put(table.row("tiny"), 0, fresh)
+    saved = json.loads((tmp_path / "docs" / "tiny" / "results.json").read_text())
+    assert saved["seeds"]["tiny/seed0"]["finished"] == "2100-01-01"
+    assert [r["fingerprint"] for r in saved["superseded"].values()] == ["made-by-an-old-config"]
+    assert [r["seed"] for r in results.Records(table, [tmp_path / "docs" / "tiny" / "results.json"]).current(
+        table.row("tiny"))] == [0]
+
+
 def test_a_table_killed_mid_row_resumes_to_the_same_result(finished, data_dir, tmp_path):
     """SIGKILL while the trained row saves its last checkpoint; the next call resumes the run
     from the checkpoint before and records what the uninterrupted table recorded."""
