@@ -806,16 +806,22 @@ def format_report(table: Table, records: Records, summary: dict) -> str:
         lines.append("")
     dec_rows = [r for r in table.rows if "decisions" in rows[r.name]]
     if dec_rows:
+        # Rows whose top-K drops candidates also report how often the neighbour the local
+        # baseline would take (the reference's next step) was left out of the graph.
+        ranked = any("ranker_dropped_share" in rows[r.name]["decisions"][split] for r in dec_rows for split in table.splits)
+        extra = (" top-K left out the reference's next neighbour |", "---|") if ranked else ("", "")
         lines.extend(["## How the trained agents move (best checkpoints, means over seeds)", "",
                       "| agent | split | decisions / episode | jumps (> 1 hop) / moves | backtracks / moves | "
-                      "episodes with a jump | SR with a jump | SR without |", "|---|---|---|---|---|---|---|---|"])
+                      "episodes with a jump | SR with a jump | SR without |" + extra[0],
+                      "|---|---|---|---|---|---|---|---|" + extra[1]])
         for r in dec_rows:
             for split in table.splits:
                 d = rows[r.name]["decisions"][split]
-                pct = lambda k: _fmt(d[k][0] * 100, d[k][1] * 100)  # noqa: E731
+                pct = lambda k: _fmt(d[k][0] * 100, d[k][1] * 100) if k in d else "-"  # noqa: E731
                 lines.append(f"| {r.label} | {split} | {_fmt(*d['decisions_per_episode'], digits=2)} | "
                              f"{pct('jump_share_of_moves')} | {pct('backtrack_share_of_moves')} | "
-                             f"{pct('episodes_with_jump')} | {pct('sr_with_jump')} | {pct('sr_without_jump')} |")
+                             f"{pct('episodes_with_jump')} | {pct('sr_with_jump')} | {pct('sr_without_jump')} |"
+                             + (f" {pct('ranker_dropped_share')} |" if ranked else ""))
         lines.append("")
     off_rows = [r for r in table.rows if "jumps_off" in rows[r.name]]
     if off_rows:

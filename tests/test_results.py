@@ -167,6 +167,21 @@ def test_a_record_made_by_an_older_config_is_superseded_not_reported(finished, d
         table.row("tiny"))] == [0]
 
 
+def test_the_report_shows_how_often_top_k_dropped_the_next_reference_neighbour(finished, data_dir, tmp_path):
+    base, _ = finished
+    record = json.loads((base / "docs" / "tiny" / "results.json").read_text())
+    for split, share in (("val_seen", 0.25), ("val_unseen", 0.125)):
+        record["seeds"]["tiny/seed0"]["eval"][split]["decisions"]["ranker_dropped_share"] = share
+    (tmp_path / "docs" / "tiny").mkdir(parents=True)
+    (tmp_path / "docs" / "tiny" / "results.json").write_text(json.dumps(record))
+    results.run_table(results.get_table("tiny"), out=tmp_path / "runs", record=tmp_path / "docs",
+                      data_dir=str(data_dir), progress=False, report_only=True)
+    text = (tmp_path / "docs" / "tiny" / "table.md").read_text()
+    assert "top-K left out the reference's next neighbour" in text
+    row = [line for line in text.splitlines() if line.startswith("| EGP (tiny) | val_unseen |") and "12.5" in line]
+    assert row and row[0].rstrip().endswith("| 12.5 ± 0.0 |"), text
+
+
 def test_a_table_killed_mid_row_resumes_to_the_same_result(finished, data_dir, tmp_path):
     """SIGKILL while the trained row saves its last checkpoint; the next call resumes the run
     from the checkpoint before and records what the uninterrupted table recorded."""
