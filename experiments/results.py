@@ -387,12 +387,8 @@ class Records:
         fingerprint differs was made before the row's config changed: it is superseded, never
         reported or counted, and the runner trains that seed again; the new record moves it to
         `superseded` ("<row>/seed<s>@<finished>"), so that the file keeps it."""
-        out = []
-        for seed in range(row.seeds):
-            rec = self.data["seeds"].get(f"{row.name}/seed{seed}")
-            if rec is not None and rec.get("fingerprint") == row_fingerprint(self.table, row, seed, None):
-                out.append(rec)
-        return out
+        recs = (self.get(row, seed, row_fingerprint(self.table, row, seed, None)) for seed in range(row.seeds))
+        return [rec for rec in recs if rec is not None]
 
     def superseded(self) -> list[str]:
         """Keys of the seed records that `current` leaves out, and of those moved aside."""

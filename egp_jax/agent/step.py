@@ -422,19 +422,21 @@ def supervision_target(ctx: Context, carry: EpisodeCarry, graph: PlannerGraph, a
     return jnp.where(ctx.episode.has_reference, supervision.target(ctx.config.supervision, inputs), graph.current)
 
 
-def records_ranker(ctx: Context) -> bool:
-    """Whether this rollout records a `RankerRecord` at each decision (a static choice)."""
-    return ctx.config.ranker_weight(ctx.agent.config.policy, ctx.sim_params.max_degree) > 0.0
-
-
 def ranker_template(agent: Agent, config: RolloutConfig, sim_params: SimParams) -> RankerRecord | None:
-    """A blank `RankerRecord` of the rollout's shapes, or None where it records none (for the
-    drivers' record buffers: `inactive_record(graph, ranker_template(...))`)."""
-    if config.ranker_weight(agent.config.policy, sim_params.max_degree) <= 0.0:
-        return None
-    size = sim_params.max_degree + 1
-    return RankerRecord(logits=jnp.zeros((size,)), action_mask=jnp.zeros((size,), bool), target=jnp.int32(0),
-                        in_graph=jnp.zeros((), bool))
+    """A blank `RankerRecord` of the rollout's shapes, or None where the rollout records none
+    (`RolloutConfig.ranker_weight` 0; a static choice): what the drivers' record buffers and
+    `inactive_record` take."""
+    return _blank_ranker(sim_params.max_degree + 1) if _records_ranker(agent, config, sim_params) else None
+
+
+def _records_ranker(agent: Agent, config: RolloutConfig, sim_params: SimParams) -> bool:
+    return config.ranker_weight(agent.config.policy, sim_params.max_degree) > 0.0
+
+
+def _blank_ranker(size: int) -> RankerRecord:
+    """No valid action, the target STOP (the last entry), nothing to drop."""
+    return RankerRecord(logits=jnp.full((size,), LARGE_NEGATIVE), action_mask=jnp.zeros((size,), bool),
+                        target=jnp.int32(size - 1), in_graph=jnp.ones((), bool))
 
 
 def ranker_record(ctx: Context, carry: EpisodeCarry, seen: Perception, graph: PlannerGraph) -> RankerRecord:
@@ -510,7 +512,7 @@ def decide(ctx: Context, carry: EpisodeCarry, step: jax.Array) -> tuple[EpisodeC
         stop=stop & active, num_nodes=jnp.sum(graph.node_mask.astype(jnp.int32)),
         route_hops=jnp.where(stop | ~active, 0, jnp.sum(route_masks[action].astype(jnp.int32))),
         action_added=graph.step_added[action],
-        ranker=ranker_record(ctx, carry, seen, graph) if records_ranker(ctx) else None,
+        ranker=ranker_record(ctx, carry, seen, graph) if _records_ranker(ctx.agent, cfg, ctx.sim_params) else None,
     )
     record = select(active, record, inactive_record(carry.graph, record.ranker))
     return select(active, new, carry._replace(key=key)), record, pending
@@ -526,10 +528,7 @@ def inactive_record(graph: PlannerGraph, ranker: RankerRecord | None = None) -> 
     """What a decision after the episode ended records: no valid action, nothing walked; with
     `ranker` (any record of the rollout's, for its shapes) a blank `RankerRecord` too."""
     n = graph.max_nodes
-    if ranker is not None:
-        size = ranker.action_mask.shape[-1]
-        ranker = RankerRecord(logits=jnp.full((size,), LARGE_NEGATIVE), action_mask=jnp.zeros((size,), bool),
-                              target=jnp.int32(size - 1), in_graph=jnp.ones((), bool))
+    ranker = None if ranker is None else _blank_ranker(ranker.action_mask.shape[-1])
     return DecisionRecord(
         logits=jnp.full((n,), LARGE_NEGATIVE), action_mask=jnp.zeros((n,), bool), action=graph.current,
         target=graph.current, active=jnp.zeros((), bool), stop=jnp.zeros((), bool),
