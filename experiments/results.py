@@ -622,7 +622,8 @@ def measure_step_times(rows: list[tuple[Table, Row, pathlib.Path]], data_dir: st
     for table, row, run_dir in rows:
         cfg = row_config(table, row, 0, data_dir)
         try:
-            loaded = runs.load_run(run_dir, [cfg.data.train_split], checkpoint="latest")
+            # Training's splits, so that the world, and with it the step's program, is training's.
+            loaded = runs.load_run(run_dir, train.training_splits(cfg), checkpoint="latest")
             cfg, dataset, state, mesh = loaded.config, loaded.dataset, loaded.train_state, loaded.mesh
         except (FileNotFoundError, ValueError):
             dataset = train.prepare_dataset(cfg, progress=False)

@@ -5,11 +5,17 @@ The tests compile far more than they run (hundreds of small programs, each run a
 so XLA's backend optimisations are off (`JAX_DISABLE_MOST_OPTIMIZATIONS`: LLVM at -O0, about
 1.5x less time per compile-bound test here); the HLO passes, and so what is computed, stay as in
 training. Set `JAX_DISABLE_MOST_OPTIMIZATIONS=0` to test the optimised programs.
+For the same reason the tests compile with XLA:CPU's classic elemental emitters instead of its
+MLIR fusion emitters (`--xla_cpu_use_fusion_emitters=false`): the training rollout's gradient,
+the suite's largest program, compiles in 22 s instead of 49 s on a 2-core Xeon (2026-12-17), and
+the programs compute the same operations. `EGP_TEST_FUSION_EMITTERS=1` keeps the default emitters.
 """
 import os
 import pathlib
 
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")  # before jax is imported; subprocesses inherit it
+if os.environ.get("EGP_TEST_FUSION_EMITTERS") != "1" and "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_cpu_use_fusion_emitters=false".strip()
 
 from egp_jax.xla_setup import single_threaded_eigen  # noqa: E402
 

@@ -99,7 +99,9 @@ def steps(tmp_path_factory):
     data_dir = tmp_path_factory.mktemp("data") / "synth_small"
     synth.generate(data_dir, size="small", progress=False)
     out = tmp_path_factory.mktemp("eight") / "eight.npz"
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu",
+    # The parent's XLA flags (the suite's compile settings, conftest.py) plus the device count.
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=8".strip()
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu",
                PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.Popen([sys.executable, "-c", DRIVER, str(data_dir), str(out), XLA_CACHE], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -10,7 +10,8 @@ import textwrap
 import pytest
 
 from egp_jax import xla_setup
-from egp_jax.training import runs, train
+from egp_jax.training import parallel, runs, train
+from egp_jax.training import state as state_lib
 from experiments import results
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -112,6 +113,16 @@ def test_a_table_finishes_and_writes_records_report_and_pictures(finished):
     assert "At convergence" in table and "At equal training time" in table and "EGP (tiny)" in table
     for name in ("tiny.png", "tiny_curves.png"):
         assert (base / "docs" / "tiny" / name).read_bytes()[:8] == PNG_SIGNATURE
+
+
+def test_the_timed_step_is_the_training_step(finished, data_dir):
+    """The side-by-side step timing loads the run's world as training did (the same splits, so
+    the same shapes): it times training's program, and compiles nothing new."""
+    table = results.get_table("tiny")
+    cfg = results.row_config(table, table.row("tiny"), 0, str(data_dir))
+    cfg = state_lib.effective_config(cfg, train.prepare_dataset(cfg, progress=False))
+    step_fn = state_lib.make_train_step(state_lib.make_agent(cfg), cfg.rollout, cfg.optim, parallel.make_mesh(cfg.devices))
+    assert step_fn._cache_size() == 1
 
 
 def test_recorded_rows_are_not_run_again(finished, data_dir, capsys):

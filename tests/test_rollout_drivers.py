@@ -13,8 +13,10 @@ from egp_jax.agent.rollout import Mode
 from tests.rollout_cases import BATCH, CONFIG, make_case
 
 
-@pytest.mark.parametrize("policy", [PolicyKind.EGP, PolicyKind.LOCAL], ids=["egp", "local"])
-@pytest.mark.parametrize("max_route_updates", [None, 1], ids=["all_updates", "one_update"])
+# The local agent moves one hop at a time (no route to update along), so it runs once.
+@pytest.mark.parametrize(("policy", "max_route_updates"),
+                         [(PolicyKind.EGP, None), (PolicyKind.EGP, 1), (PolicyKind.LOCAL, None)],
+                         ids=["egp-all_updates", "egp-one_update", "local"])
 def test_early_exit_gives_the_same_rollout_as_scanning_every_slot(policy, max_route_updates):
     config = dataclasses.replace(CONFIG, max_route_updates=max_route_updates)
     _, sim_params, agent, _, batch = make_case(policy, config)
@@ -40,10 +42,11 @@ def test_early_exit_gives_the_same_rollout_as_scanning_every_slot(policy, max_ro
 def test_batch_route_updates_give_the_scanned_rollout_and_its_gradient():
     """Training's rollout (the route updates in rounds outside the vmap, with a hand-written
     VJP) has the outputs, loss and gradient of the rollout that scans every update slot.
-    Rematerialised decisions (`remat_decisions`, here on the reference and on a second fast run)
+    Rematerialised decisions (`remat_decisions`, here on the reference and on the chunked run)
     and decisions scanned in groups of growing capacity (`capacity_chunks`) change what reverse
-    mode stores, never what it computes; the compiled temporaries shrink
-    (XLA's memory analysis: deterministic, not a timing)."""
+    mode stores, never what it computes; together they shrink the compiled temporaries (XLA's
+    memory analysis: deterministic, not a timing; `experiments.bench.remat` measures remat's
+    share alone). Three compiles, each of a whole rollout's gradient: the suite's costliest test."""
     config = CONFIG
     _, sim_params, agent, _, batch = make_case(PolicyKind.EGP, config)
     params = rollout_lib.init_params(agent, config, sim_params, jax.tree.map(lambda x: x[0], batch), jax.random.key(3))
@@ -57,11 +60,10 @@ def test_batch_route_updates_give_the_scanned_rollout_and_its_gradient():
         return jax.device_get(compiled(params)), compiled.memory_analysis().temp_size_in_bytes
 
     ((loss, fast), grads), temp = run(config)
-    ((loss_remat, _), grads_remat), temp_remat = run(dataclasses.replace(config, remat_decisions=True))
     # Decisions in groups whose graphs have fewer slots (`capacity_chunks`) change nothing either.
-    chunked_config = dataclasses.replace(config, capacity_chunks=3)
+    chunked_config = dataclasses.replace(config, capacity_chunks=3, remat_decisions=True)
     assert len({c[2] for c in chunked_config.decision_chunks(sim_params.max_degree)}) == 3
-    ((loss_chunked, chunked), grads_chunked), _ = run(chunked_config)
+    ((loss_chunked, chunked), grads_chunked), temp_chunked = run(chunked_config)
     ((loss_ref, full), grads_ref), _ = run(dataclasses.replace(config, early_exit=False, remat_decisions=True))
     hops = np.where(full.active, full.route_hops, 0)
     assert (hops > 2).any(), "no jump with several intermediate hops: one round would do"
@@ -75,15 +77,14 @@ def test_batch_route_updates_give_the_scanned_rollout_and_its_gradient():
                 b = getattr(b, key.name)
             np.testing.assert_allclose(a, b, rtol=tol, atol=tol, err_msg=f"{name} {jax.tree_util.keystr(path)}")
     scale = max(float(np.max(np.abs(g))) for g in jax.tree.leaves(grads_ref))
-    for name, value, g_tree in (("fast", loss, grads), ("fast, remat", loss_remat, grads_remat),
-                                ("chunked", loss_chunked, grads_chunked)):
+    for name, value, g_tree in (("fast", loss, grads), ("chunked, remat", loss_chunked, grads_chunked)):
         np.testing.assert_allclose(value, loss_ref, rtol=1e-5, err_msg=name)
         for path, g in jax.tree_util.tree_leaves_with_path(g_tree):
             ref = grads_ref
             for key in path:
                 ref = ref[key.key]
             np.testing.assert_allclose(g, ref, rtol=1e-4, atol=5e-6 * scale, err_msg=f"{name} {jax.tree_util.keystr(path)}")
-    assert temp_remat < temp, (temp_remat, temp)
+    assert temp_chunked < temp, (temp_chunked, temp)
 
 
 @pytest.mark.parametrize("policy", [PolicyKind.EGP, PolicyKind.LOCAL], ids=["egp", "local"])
@@ -101,7 +102,8 @@ def test_streamed_rollout_equals_the_batched_one(policy):
     assert (full.ranker is not None) is (policy is PolicyKind.EGP)
     lengths = full.active.sum(1)
     assert lengths.min() < lengths.max(), "equal lengths: no slot would be refilled out of order"
-    for slots in (1, 2, 4, BATCH + 3):
+    # One slot (every episode in turn), fewer slots than episodes, more slots than episodes.
+    for slots in (1, 4, BATCH + 3):
         streamed = jax.device_get(jax.jit(
             lambda p: rollout_lib.rollout_stream(agent, p, config, sim_params, batch, key, slots))(params))
         for path, a in jax.tree_util.tree_leaves_with_path(streamed):

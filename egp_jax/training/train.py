@@ -84,8 +84,15 @@ def prepare_dataset(cfg: Config, *, generate_data: bool = True, progress: bool =
 
         print(f"generating the synth benchmark ({size}) into {data_dir}", file=sys.stderr)
         synth.generate(str(data_dir), seed=0, size=size, progress=progress)
-    splits = [cfg.data.train_split, *[s for s in cfg.data.eval_splits if s != cfg.data.train_split]]
-    return load_dataset(cfg.data, splits, progress=progress)
+    return load_dataset(cfg.data, training_splits(cfg), progress=progress)
+
+
+def training_splits(cfg: Config) -> list[str]:
+    """The splits a training run loads: the train split, then the evaluation splits. Their scans
+    together set the world's shapes (`SimParams`: scans, the largest degree and so the graph's
+    capacity), so a program that must be training's own (e.g. a step timed apart from the run)
+    loads the same ones."""
+    return [cfg.data.train_split, *[s for s in cfg.data.eval_splits if s != cfg.data.train_split]]
 
 
 def config_differences(old: Config, new: Config) -> list[str]:
