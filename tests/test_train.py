@@ -120,9 +120,10 @@ def test_loss_falls_on_a_fixed_batch(data_dir):
     state = state_lib.fresh_train_state(cfg, dataset, mesh)
     step = state_lib.make_train_step(state_lib.make_agent(cfg), cfg.rollout, cfg.optim, mesh)
     batch = parallel.shard_batch(dataset.splits["train"].batch(np.arange(cfg.batch_size)), mesh)
+    sim_params = parallel.replicate(dataset.sim_params, mesh)  # placed as `train` places it: one trace
     losses = []
     for _ in range(14):
-        state, metrics = step(state, dataset.sim_params, batch)
+        state, metrics = step(state, sim_params, batch)
         losses.append(float(metrics.loss))
     chex.assert_tree_all_finite((state.params, metrics))
     assert int(state.step) == 14
