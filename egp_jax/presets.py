@@ -138,6 +138,9 @@ def _ablations(base: Config) -> dict[str, Config]:
         # differ from the runs recorded before the ranker had a loss).
         **{f"{n}_topk{k}": replace(base, name=f"{n}_topk{k}", rollout=replace(base.rollout, top_k=k, ranker_loss=1.0))
            for k in (3, 4, 5, 10)},
+        # The top-K rows' auxiliary loss alone: every candidate kept (K = 16), the local logits
+        # trained all the same; it tells the ranker's loss apart from the smaller action space.
+        f"{n}_ranker_loss": replace(base, name=f"{n}_ranker_loss", rollout=replace(base.rollout, ranker_loss=1.0)),
         f"{n}_sup_shortest": replace(
             base, name=f"{n}_sup_shortest", rollout=replace(base.rollout, supervision=Supervision.SHORTEST)
         ),
