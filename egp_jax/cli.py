@@ -56,6 +56,7 @@ def _cmd_agent(args):
     summary = evaluate.run_reference_agent(
         args.kind, data_dir=args.data, split=args.split, out=args.out, seed=args.seed,
         batch_size=args.batch_size, dataset=args.dataset, connectivity_dir=args.connectivity,
+        num_hops=args.num_hops, max_episodes=args.max_episodes,
     )
     print(json.dumps(summary, sort_keys=True))
 
@@ -142,6 +143,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--num-hops", type=int, default=5, help="hops of the random and blind walks (default: 5, as in R2R)")
+    p.add_argument("--max-episodes", type=int, default=None, help="the split's first N episodes only (file order)")
     p.set_defaults(fn=_cmd_agent)
 
     p = sub.add_parser("train", help="train a model")

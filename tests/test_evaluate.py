@@ -87,6 +87,22 @@ def test_max_episodes(dataset):
     assert [s["instr_id"] for s in r.submission] == list(dataset.splits["val_seen"].instr_ids[:5])
 
 
+def test_random_walk_length_and_the_agent_command(dataset, data_dir, tmp_path, capsys):
+    """`egp agent --num-hops N --max-episodes M`: the random walk takes at most N hops (exactly N
+    where the graph allows), over the split's first M episodes."""
+    episodes = 6
+    code = cli.main(["agent", "--kind", "random", "--split", "val_unseen", "--data", str(data_dir), "--num-hops", "2",
+                     "--max-episodes", str(episodes), "--batch-size", "4", "--out", str(tmp_path / "walk.json")])
+    assert code in (0, None)
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    submission = json.loads((tmp_path / "walk.json").read_text())
+    assert summary["num_episodes"] == episodes and len(submission) == episodes
+    hops = [len(s["trajectory"]) - 1 for s in submission]
+    assert max(hops) == 2 and min(hops) >= 1, hops
+    with pytest.raises(ValueError, match="num_hops"):
+        evaluate.reference_rollout_fn("random", max_hops=3, num_hops=4)
+
+
 def test_format_table_rows_and_scale():
     summary = {"trajectory_length": 9.5, "nav_error": 2.25, "success_rate": 0.5, "oracle_success_rate": 0.75,
                "spl": 0.4, "ndtw": 0.6, "sdtw": 0.35, "cls": 0.55, "num_episodes": 12}

@@ -169,14 +169,22 @@ def write_result(result: SplitResult, out_dir: str | pathlib.Path, prefix: str) 
 
 
 @functools.lru_cache(maxsize=None)
-def reference_rollout_fn(kind: str, max_hops: int) -> RolloutFn:
-    """A reference agent as a `RolloutFn` (one function object per arguments: compiled once)."""
+def reference_rollout_fn(kind: str, max_hops: int, num_hops: int = reference_agents.RANDOM_HOPS) -> RolloutFn:
+    """A reference agent as a `RolloutFn` (one function object per arguments: compiled once).
+
+    `num_hops` is the length of the random and blind walks (the R2R paper's 5 by default); the
+    scan runs `max_hops + 1` hops, so for those walks `max_hops` must be at least `num_hops`.
+    """
     agent = reference_agents.ReferenceAgent.parse(kind)
+    walks = (reference_agents.ReferenceAgent.RANDOM, reference_agents.ReferenceAgent.BLIND)
+    if agent in walks and not 1 <= num_hops <= max_hops:
+        raise ValueError(f"num_hops must be in [1, max_hops={max_hops}], got {num_hops}")
 
     def fn(sim_params: SimParams, batch: EpisodeBatch, key: jax.Array):
         keys = jax.random.split(key, batch.scan.shape[0])
         traj, sim_state = jax.vmap(
-            lambda e, k: reference_agents.rollout_reference(agent, sim_params, e, k, max_hops=max_hops)
+            lambda e, k: reference_agents.rollout_reference(agent, sim_params, e, k, max_hops=max_hops,
+                                                            num_hops=num_hops)
         )(batch, keys)
         return traj, {"invalid_steps": sim_state.num_invalid_steps}
 
@@ -193,17 +201,22 @@ def run_reference_agent(
     batch_size: int = 256,
     dataset: str = "R2R",
     connectivity_dir: str | None = None,
+    num_hops: int = reference_agents.RANDOM_HOPS,
+    max_episodes: int | None = None,
 ) -> dict[str, float]:
     """`egp agent`: rolls a reference agent out over a split and writes a submission file.
 
-    Returns the jitted metrics' summary (the scorer gives the same numbers from the file).
+    `num_hops`: the random and blind walks' length; `max_episodes`: the split's first episodes
+    only (file order). Returns the jitted metrics' summary (the scorer gives the same numbers
+    from the file).
     """
     data = DataConfig(data_dir=data_dir, connectivity_dir=connectivity_dir, dataset=dataset, features="none",
                       vocab=None)
     ds = load_dataset(data, [split])
-    max_hops = max(ds.splits[split].max_path_len - 1, 5) + 1
+    max_hops = max(ds.splits[split].max_path_len - 1, num_hops) + 1
     result = evaluate_split(
-        reference_rollout_fn(kind, max_hops), ds, split, batch_size=batch_size, key=jax.random.key(seed)
+        reference_rollout_fn(kind, max_hops, num_hops), ds, split, batch_size=batch_size, key=jax.random.key(seed),
+        max_episodes=max_episodes,
     )
     pathlib.Path(out).parent.mkdir(parents=True, exist_ok=True)
     pathlib.Path(out).write_text(json.dumps(result.submission))

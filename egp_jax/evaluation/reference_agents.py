@@ -21,6 +21,9 @@ from egp_jax.env.world import SimParams
 from egp_jax.errors import parse_enum
 
 
+RANDOM_HOPS = 5  # the R2R paper's random baseline: a random heading, then 5 hops
+
+
 class ReferenceAgent(enum.Enum):
     STOP = "stop"
     RANDOM = "random"
@@ -83,7 +86,7 @@ def rollout_reference(
     key: jax.Array,
     *,
     max_hops: int,
-    num_hops: int = 5,
+    num_hops: int = RANDOM_HOPS,
 ) -> tuple[trajectory_lib.Trajectory, SimState]:
     """Rolls one episode out (unbatched; vmap over episodes and keys). Jittable.
 
