@@ -13,7 +13,7 @@
   instructions without image features, sized for the 2-core CPU (the real-data result tables).
 * ablations of the synth preset (and of `r2r`): `synth_local` (the base agent alone),
   `synth_mp0` (no message passing), `synth_mp0_channels1`, `synth_channels1`,
-  `synth_graphdim_x3`, `synth_topk3` / `4` / `5` / `10`, `synth_sup_shortest`,
+  `synth_graphdim_x3` (1 channel, planning dimension x3), `synth_topk3` / `4` / `5` / `10`, `synth_sup_shortest`,
   `synth_sup_furthest`, `synth_full_graph`, `synth_pool_proxies` (pooling softmax over proxies),
   `synth_no_route_updates`, `synth_no_vision`.
 """
@@ -131,7 +131,9 @@ def _ablations(base: Config) -> dict[str, Config]:
                                       name=f"{n}_mp0_channels1"),
         f"{n}_channels1": replace(_planner(base, num_channels=1), name=f"{n}_channels1"),
         f"{n}_pool_proxies": replace(_planner(base, pool_norm=PoolNorm.PROXIES), name=f"{n}_pool_proxies"),
-        f"{n}_graphdim_x3": replace(_planner(base, plan_dim=3 * p.plan_dim), name=f"{n}_graphdim_x3"),
+        # The paper's control for the channels' extra parameters: ONE channel with three times the
+        # planning dimension (768 against 256 at 3 channels), not the default channels widened.
+        f"{n}_graphdim_x3": replace(_planner(base, plan_dim=3 * p.plan_dim, num_channels=1), name=f"{n}_graphdim_x3"),
         f"{n}_full_graph": replace(_planner(base, full_graph=True), name=f"{n}_full_graph"),
         # Top-K below the degree: the local logits that rank candidates are trained (weight 1,
         # what `ranker_loss=None` picks there too; explicit, so that these runs' fingerprints

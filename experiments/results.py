@@ -199,7 +199,7 @@ TABLES: dict[str, Table] = {
                 budget=Budget(3000, 9000), paper="SR 42"),
             Row("synth_channels1", "EGP, 2 message-passing steps, 1 channel", config="synth_channels1", seeds=2,
                 budget=Budget(3000, 9000), paper="SR 50 (3 steps)"),
-            Row("synth_graphdim_x3", "EGP, planner dimension x3", config="synth_graphdim_x3", seeds=2,
+            Row("synth_graphdim_x3", "EGP, 1 channel, planner dimension x3", config="synth_graphdim_x3", seeds=2,
                 budget=Budget(3000, 9000), paper="SR 49"),
             Row("synth_sup_shortest", "EGP, shortest-path supervision", config="synth_sup_shortest", seeds=2,
                 budget=Budget(3000, 9000), paper="SR 46"),

@@ -61,8 +61,10 @@ def test_batch_route_updates_give_the_scanned_rollout_and_its_gradient():
 
     ((loss, fast), grads), temp = run(config)
     # Decisions in groups whose graphs have fewer slots (`capacity_chunks`) change nothing either.
-    chunked_config = dataclasses.replace(config, capacity_chunks=3, remat_decisions=True)
-    assert len({c[2] for c in chunked_config.decision_chunks(sim_params.max_degree)}) == 3
+    # Two groups (one boundary where the graph's slots grow) test what training's three do; each
+    # group is another traced and compiled copy of the decision, so three cost a third more.
+    chunked_config = dataclasses.replace(config, capacity_chunks=2, remat_decisions=True)
+    assert len({c[2] for c in chunked_config.decision_chunks(sim_params.max_degree)}) == 2
     ((loss_chunked, chunked), grads_chunked), temp_chunked = run(chunked_config)
     ((loss_ref, full), grads_ref), _ = run(dataclasses.replace(config, early_exit=False, remat_decisions=True))
     hops = np.where(full.active, full.route_hops, 0)

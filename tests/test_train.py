@@ -91,6 +91,38 @@ def test_optimizer_is_clipped_adam(clip):
     chex.assert_trees_all_close(p_ours, p_ref, rtol=0, atol=0)
 
 
+# Each ablation changes what its name says and nothing else (the paper's Table 3 rows).
+ABLATION_FIELDS = {
+    "local": {"agent.policy"},
+    "mp0": {"agent.planner.pool_steps", "agent.planner.plan_steps"},
+    "mp0_channels1": {"agent.planner.pool_steps", "agent.planner.plan_steps", "agent.planner.num_channels"},
+    "channels1": {"agent.planner.num_channels"},
+    "graphdim_x3": {"agent.planner.plan_dim", "agent.planner.num_channels"},
+    "topk3": {"rollout.top_k", "rollout.ranker_loss"},
+    "topk4": {"rollout.top_k", "rollout.ranker_loss"},
+    "topk5": {"rollout.top_k", "rollout.ranker_loss"},
+    "topk10": {"rollout.top_k", "rollout.ranker_loss"},
+    "ranker_loss": {"rollout.ranker_loss"},
+    "sup_shortest": {"rollout.supervision"},
+    "sup_furthest": {"rollout.supervision"},
+    "full_graph": {"agent.planner.full_graph"},
+    "pool_proxies": {"agent.planner.pool_norm"},
+    "no_route_updates": {"rollout.update_along_route"},
+    "no_vision": {"data.features"},
+}
+
+
+@pytest.mark.parametrize("base", ["synth", "r2r"])
+def test_each_ablation_changes_only_what_it_names(base):
+    suffixes = {n[len(base) + 1:] for n in configs.PRESETS if n.startswith(base + "_")}
+    assert set(ABLATION_FIELDS) <= suffixes, set(ABLATION_FIELDS) - suffixes
+    for name, fields in ABLATION_FIELDS.items():
+        changed = set(train.config_differences(configs.get(base), configs.get(f"{base}_{name}"))) - {"name"}
+        assert changed == fields, (name, changed)
+    x3 = configs.get(f"{base}_graphdim_x3").agent.planner
+    assert (x3.num_channels, x3.plan_dim) == (1, 3 * configs.get(base).agent.planner.plan_dim)
+
+
 @pytest.mark.parametrize("name, size", [("synth", "default"), ("synth_small", "small"), ("synth_large", "large"),
                                         ("R2R", None), ("synthetic", None)])
 def test_synth_size_of(name, size):
