@@ -52,7 +52,7 @@ from egp_jax import presets as configs
 from egp_jax import xla_setup
 from egp_jax.agent.networks import PolicyKind
 from egp_jax.config import Config
-from egp_jax.evaluation import evaluate, reference_agents
+from egp_jax.evaluation import evaluate
 from egp_jax.training import parallel, runs, train
 from egp_jax.training import state as state_lib
 from egp_jax.xla_setup import single_threaded_eigen
@@ -598,7 +598,7 @@ def run_reference_seed(table: Table, row: Row, seed: int, data_dir: str | None) 
     dataset = train.prepare_dataset(cfg, progress=False)
     out = {}
     for split in table.splits:
-        max_hops = max(dataset.splits[split].max_path_len - 1, reference_agents.RANDOM_HOPS) + 1
+        max_hops = evaluate.reference_scan_hops(dataset.splits[split])
         result = evaluate.evaluate_split(
             evaluate.reference_rollout_fn(row.reference, max_hops), dataset, split, batch_size=cfg.eval_batch_size,
             key=jax.random.fold_in(jax.random.key(seed), 1), max_episodes=cfg.data.max_eval_episodes, progress=False)

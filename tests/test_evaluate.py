@@ -46,7 +46,7 @@ def _score_file(data_dir, split, submission):
 
 
 def _max_hops(dataset, split):
-    return max(dataset.splits[split].max_path_len - 1, 5) + 1
+    return evaluate.reference_scan_hops(dataset.splits[split])
 
 
 @pytest.mark.parametrize("split", SPLITS)

@@ -168,6 +168,12 @@ def write_result(result: SplitResult, out_dir: str | pathlib.Path, prefix: str) 
     return {"submission": str(sub), "metrics": str(met)}
 
 
+def reference_scan_hops(episodes: EpisodeSet, num_hops: int = reference_agents.RANDOM_HOPS) -> int:
+    """The hops a reference agent's scan needs on a split: room for its longest reference path
+    (the shortest agent walks it) and for a walk of `num_hops`, plus the final stop."""
+    return max(episodes.max_path_len - 1, num_hops) + 1
+
+
 @functools.lru_cache(maxsize=None)
 def reference_rollout_fn(kind: str, max_hops: int, num_hops: int = reference_agents.RANDOM_HOPS) -> RolloutFn:
     """A reference agent as a `RolloutFn` (one function object per arguments: compiled once).
@@ -213,7 +219,7 @@ def run_reference_agent(
     data = DataConfig(data_dir=data_dir, connectivity_dir=connectivity_dir, dataset=dataset, features="none",
                       vocab=None)
     ds = load_dataset(data, [split])
-    max_hops = max(ds.splits[split].max_path_len - 1, num_hops) + 1
+    max_hops = reference_scan_hops(ds.splits[split], num_hops)
     result = evaluate_split(
         reference_rollout_fn(kind, max_hops, num_hops), ds, split, batch_size=batch_size, key=jax.random.key(seed),
         max_episodes=max_episodes,

@@ -26,7 +26,7 @@ from egp_jax.config import Config
 from egp_jax.env.dataset import Dataset, load_dataset
 from egp_jax.env.episodes import EpisodeSet
 from egp_jax.errors import DataError
-from egp_jax.evaluation import evaluate, reference_agents
+from egp_jax.evaluation import evaluate
 from egp_jax.training import checkpoint as checkpoint_lib
 from egp_jax.training import parallel
 from egp_jax.training.runs import CONFIG_FILE, CURVES_FILE, METRICS_FILE, eval_key, read_events, read_run_config
@@ -358,7 +358,7 @@ def _reference_results(cfg: Config, dataset: Dataset, key: jax.Array) -> dict[st
     """The random reference agent on the evaluation splits, for comparison in the final table."""
     out = {}
     for split in cfg.data.eval_splits:
-        max_hops = max(dataset.splits[split].max_path_len - 1, reference_agents.RANDOM_HOPS) + 1
+        max_hops = evaluate.reference_scan_hops(dataset.splits[split])
         fn = evaluate.reference_rollout_fn("random", max_hops)
         out[split] = evaluate.evaluate_split(
             fn, dataset, split, batch_size=cfg.eval_batch_size, key=key, max_episodes=cfg.data.max_eval_episodes,
