@@ -19,11 +19,12 @@ setup: .venv/.stamp
 
 # pytest exits 5 when it collects no test; that is a failure here, as any non-zero code is.
 # The suite runs in TEST_WORKERS processes (pytest-xdist), one test file per process at a time,
-# so that a file's module fixtures compile once.
-# `make test` leaves out the checks marked slow (the benchmark harness end to end); `make
-# test-all` runs every test.
+# so that a file's module fixtures compile once, the heaviest files first (the order set in
+# tests/conftest.py; `--no-loadscope-reorder` keeps xdist from reordering by test count).
+# `make test` leaves out the checks marked slow (the benchmark harness end to end, its
+# profilers); `make test-all` runs every test.
 TEST_WORKERS ?= 2
-PYTEST := $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
+PYTEST := $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 test: setup
 	$(PYTEST) -m "not slow" tests; rc=$$?; \
 	  if [ $$rc -eq 5 ]; then echo "make test: no tests were collected" >&2; fi; exit $$rc

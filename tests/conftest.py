@@ -38,3 +38,24 @@ def shared_data() -> pathlib.Path:
     if not (SHARED_DATA / "connectivity").is_dir():
         pytest.skip(f"real R2R data not found at {SHARED_DATA} (set EGP_SHARED_DATA)")
     return SHARED_DATA
+
+
+# The suite runs in two xdist workers, one test file at a time each (`--dist loadfile`, see the
+# Makefile). A few files hold most of its time (each traces and compiles whole rollouts), so
+# they are handed out first and the many short files fill in after them: both workers then
+# finish together. Measured with `pytest --durations=0` (2026-12-17, 2-core Xeon, cold XLA
+# cache; seconds per file): only the order depends on this list, never what runs.
+HEAVIEST_FIRST = (
+    "test_rollout_drivers.py",  # ~210 s
+    "test_results.py",  # ~190 s
+    "test_rollout.py",  # ~160 s
+    "test_train.py",  # ~120 s
+    "test_evaluate.py",  # ~80 s
+    "test_parallel.py",  # ~70 s
+    "test_bench.py",  # ~55 s
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(HEAVIEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order

@@ -159,6 +159,7 @@ def test_quick_bench_runs_end_to_end(shared_data, tmp_path):
     assert len(results["machine"]["load_start"]) == 3 and len(results["machine"]["load_end"]) == 3
 
 
+@pytest.mark.slow  # a profiled compile and run (~20 s): a check of the bench tools, `make test-all` runs it
 def test_profile_attributes_op_time_to_both_gnns(tmp_path, capsys):
     """The profiling tool maps executed XLA ops back to the planner's parts."""
     from experiments.bench import profile
@@ -170,6 +171,7 @@ def test_profile_attributes_op_time_to_both_gnns(tmp_path, capsys):
     assert (tmp_path / "program.hlo.txt").exists() and "GNN_L" in capsys.readouterr().out
 
 
+@pytest.mark.slow  # a profiled train step on the real graphs (~40 s): `make test-all` runs it
 def test_step_profile_splits_a_train_step_into_its_parts(shared_data, tmp_path):
     """Every part of a (tiny) train step gets op time, forward and backward, and the parts add up."""
     from experiments.bench import profile

@@ -1,5 +1,6 @@
 """The EGP and local-agent rollouts: one trace, legal moves, STOP, no-ops, gradients, overflow."""
 import dataclasses
+import functools
 
 import chex
 import jax
@@ -13,10 +14,18 @@ from egp_jax.agent.supervision import Supervision
 from tests.rollout_cases import BATCH, CONFIG, make_case
 
 
+@functools.lru_cache(maxsize=None)
+def _rollout_fn(policy, config, mode):
+    """The jitted rollout of `make_case(policy)` under `config`: one trace and compile per
+    module for the tests that run the same program (each costs seconds)."""
+    _, sim_params, agent, _, _ = make_case(policy)
+    return jax.jit(lambda p, b, k: rollout_lib.rollout(agent, p, config, sim_params, b, k, mode))
+
+
 @pytest.fixture(scope="module", params=[PolicyKind.EGP, PolicyKind.LOCAL], ids=["egp", "local"])
 def rolled(request):
     world, sim_params, agent, params, batch = make_case(request.param)
-    fn = jax.jit(lambda p, b, k: rollout_lib.rollout(agent, p, CONFIG, sim_params, b, k, Mode.SAMPLE))
+    fn = _rollout_fn(request.param, CONFIG, Mode.SAMPLE)
     outs = [jax.device_get(fn(params, batch, jax.random.key(s))) for s in range(3)]
     return request.param, world, sim_params, agent, params, batch, outs
 
@@ -134,16 +143,11 @@ def _check_ranker(world, sim_params, batch, config, out):
 
 
 def test_rollout_traces_once_and_argmax_is_deterministic():
-    _, sim_params, agent, params, batch = make_case()
-
-    @jax.jit
-    @chex.assert_max_traces(n=1)
-    def fn(p, b, k):
-        return rollout_lib.rollout(agent, p, CONFIG, sim_params, b, k, Mode.ARGMAX)
-
-    chex.clear_trace_counter()
+    _, _, _, params, batch = make_case()
+    fn = _rollout_fn(PolicyKind.EGP, CONFIG, Mode.ARGMAX)
     a = fn(params, batch, jax.random.key(0))
     b = fn(params, batch, jax.random.key(1))  # the key is unused in argmax mode
+    assert fn._cache_size() == 1  # another key, the same program
     np.testing.assert_array_equal(np.asarray(a.trajectory.viewpoint), np.asarray(b.trajectory.viewpoint))
 
 
@@ -162,10 +166,7 @@ def test_more_node_capacity_does_not_change_the_rollout():
     _, sim_params, agent, params, batch = make_case()
     nodes, edges = CONFIG.capacity(sim_params.max_degree)
     big = dataclasses.replace(CONFIG, max_nodes=nodes + 9, max_edges=edges + 13)
-    run = lambda cfg: jax.jit(lambda p, b, k: rollout_lib.rollout(agent, p, cfg, sim_params, b, k, Mode.ARGMAX))(
-        params, batch, jax.random.key(0)
-    )
-    a, b = run(CONFIG), run(big)
+    a, b = (_rollout_fn(PolicyKind.EGP, cfg, Mode.ARGMAX)(params, batch, jax.random.key(0)) for cfg in (CONFIG, big))
     np.testing.assert_array_equal(np.asarray(a.trajectory.viewpoint), np.asarray(b.trajectory.viewpoint))
     n = nodes
     np.testing.assert_allclose(np.asarray(a.logits), np.asarray(b.logits)[..., :n], rtol=1e-4, atol=1e-4)
@@ -177,7 +178,7 @@ def test_max_jump_hops_cuts_the_global_actions_to_neighbours():
     world, sim_params, agent, params, batch = make_case()
     near = dataclasses.replace(CONFIG, max_jump_hops=1)
     for config, jumps in ((CONFIG, True), (near, False)):
-        fn = jax.jit(lambda p, b, k, c=config: rollout_lib.rollout(agent, p, c, sim_params, b, k, Mode.SAMPLE))
+        fn = _rollout_fn(PolicyKind.EGP, config, Mode.SAMPLE)  # unrestricted: the `rolled` fixture's program
         hops = np.concatenate([np.asarray(fn(params, batch, jax.random.key(s)).route_hops) for s in range(3)])
         assert bool(hops.max() > 1) is jumps, hops
     out = jax.device_get(fn(params, batch, jax.random.key(0)))

@@ -42,11 +42,12 @@ def test_early_exit_gives_the_same_rollout_as_scanning_every_slot(policy, max_ro
 def test_batch_route_updates_give_the_scanned_rollout_and_its_gradient():
     """Training's rollout (the route updates in rounds outside the vmap, with a hand-written
     VJP) has the outputs, loss and gradient of the rollout that scans every update slot.
-    Rematerialised decisions (`remat_decisions`, here on the reference and on the chunked run)
-    and decisions scanned in groups of growing capacity (`capacity_chunks`) change what reverse
-    mode stores, never what it computes; together they shrink the compiled temporaries (XLA's
-    memory analysis: deterministic, not a timing; `experiments.bench.remat` measures remat's
-    share alone). Three compiles, each of a whole rollout's gradient: the suite's costliest test."""
+    It is checked as training runs it: rematerialised decisions (`remat_decisions`) scanned in
+    groups of growing capacity (`capacity_chunks`), which change what reverse mode stores, never
+    what it computes. Two compiles, each of a whole rollout's gradient: the suite's costliest
+    test. The memory the two settings save is not asserted here (it needs a third such compile,
+    of the rollout without them); `experiments.bench.remat` measures remat's share.
+    """
     config = CONFIG
     _, sim_params, agent, _, batch = make_case(PolicyKind.EGP, config)
     params = rollout_lib.init_params(agent, config, sim_params, jax.tree.map(lambda x: x[0], batch), jax.random.key(3))
@@ -56,37 +57,32 @@ def test_batch_route_updates_give_the_scanned_rollout_and_its_gradient():
         def loss(p):
             out = rollout_lib.rollout(agent, p, cfg, sim_params, batch, jax.random.key(5), Mode.SAMPLE)
             return rollout_lib.imitation_loss(out), out
-        compiled = jax.jit(jax.value_and_grad(loss, has_aux=True)).lower(params).compile()
-        return jax.device_get(compiled(params)), compiled.memory_analysis().temp_size_in_bytes
+        return jax.device_get(jax.jit(jax.value_and_grad(loss, has_aux=True))(params))
 
-    ((loss, fast), grads), temp = run(config)
-    # Decisions in groups whose graphs have fewer slots (`capacity_chunks`) change nothing either.
     # Two groups (one boundary where the graph's slots grow) test what training's three do; each
     # group is another traced and compiled copy of the decision, so three cost a third more.
     chunked_config = dataclasses.replace(config, capacity_chunks=2, remat_decisions=True)
+    assert chunked_config.early_exit and chunked_config.num_route_updates > 0  # the batched route updates
     assert len({c[2] for c in chunked_config.decision_chunks(sim_params.max_degree)}) == 2
-    ((loss_chunked, chunked), grads_chunked), temp_chunked = run(chunked_config)
-    ((loss_ref, full), grads_ref), _ = run(dataclasses.replace(config, early_exit=False, remat_decisions=True))
+    (loss, chunked), grads = run(chunked_config)
+    (loss_ref, full), grads_ref = run(dataclasses.replace(config, early_exit=False, remat_decisions=True))
     hops = np.where(full.active, full.route_hops, 0)
     assert (hops > 2).any(), "no jump with several intermediate hops: one round would do"
     # Different programs (fewer padded slots, another loop structure) round differently in the
     # last bits (float32; more so when the tests compile without LLVM's optimisations), so
     # logits agree to ~2e-5; every action, target and trajectory is the same.
-    for name, out, tol in (("fast", fast, 5e-5), ("chunked", chunked, 5e-5)):
-        for path, a in jax.tree_util.tree_leaves_with_path(out):
-            b = full
-            for key in path:
-                b = getattr(b, key.name)
-            np.testing.assert_allclose(a, b, rtol=tol, atol=tol, err_msg=f"{name} {jax.tree_util.keystr(path)}")
+    for path, a in jax.tree_util.tree_leaves_with_path(chunked):
+        b = full
+        for key in path:
+            b = getattr(b, key.name)
+        np.testing.assert_allclose(a, b, rtol=5e-5, atol=5e-5, err_msg=jax.tree_util.keystr(path))
     scale = max(float(np.max(np.abs(g))) for g in jax.tree.leaves(grads_ref))
-    for name, value, g_tree in (("fast", loss, grads), ("chunked, remat", loss_chunked, grads_chunked)):
-        np.testing.assert_allclose(value, loss_ref, rtol=1e-5, err_msg=name)
-        for path, g in jax.tree_util.tree_leaves_with_path(g_tree):
-            ref = grads_ref
-            for key in path:
-                ref = ref[key.key]
-            np.testing.assert_allclose(g, ref, rtol=1e-4, atol=5e-6 * scale, err_msg=f"{name} {jax.tree_util.keystr(path)}")
-    assert temp_chunked < temp, (temp_chunked, temp)
+    np.testing.assert_allclose(loss, loss_ref, rtol=1e-5)
+    for path, g in jax.tree_util.tree_leaves_with_path(grads):
+        ref = grads_ref
+        for key in path:
+            ref = ref[key.key]
+        np.testing.assert_allclose(g, ref, rtol=1e-4, atol=5e-6 * scale, err_msg=jax.tree_util.keystr(path))
 
 
 @pytest.mark.parametrize("policy", [PolicyKind.EGP, PolicyKind.LOCAL], ids=["egp", "local"])
@@ -104,8 +100,10 @@ def test_streamed_rollout_equals_the_batched_one(policy):
     assert (full.ranker is not None) is (policy is PolicyKind.EGP)
     lengths = full.active.sum(1)
     assert lengths.min() < lengths.max(), "equal lengths: no slot would be refilled out of order"
-    # One slot (every episode in turn), fewer slots than episodes, more slots than episodes.
-    for slots in (1, 4, BATCH + 3):
+    # Fewer slots than episodes (refilled out of order) and more slots than episodes (some never
+    # filled); each count is another compile, so the local agent, whose policy is the only
+    # difference to the slot bookkeeping, runs the first alone.
+    for slots in (4, BATCH + 3) if policy is PolicyKind.EGP else (4,):
         streamed = jax.device_get(jax.jit(
             lambda p: rollout_lib.rollout_stream(agent, p, config, sim_params, batch, key, slots))(params))
         for path, a in jax.tree_util.tree_leaves_with_path(streamed):

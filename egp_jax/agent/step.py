@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -571,10 +572,16 @@ def init_params(agent: Agent, config: RolloutConfig, sim_params: SimParams, epis
         max_nodes, max_edges, node_dim, simulator.ANGLE_FEATURE_SIZE, episode.start, jnp.zeros((node_dim,))
     )
     location_dim = sim_params.feature_size + feature_size + agent.config.hidden_dim
+    return _jitted_init(agent, d, feature_size, location_dim)(key, episode.tokens, episode.token_mask, graph)
+
+
+@functools.lru_cache(maxsize=64)
+def _jitted_init(agent: Agent, max_degree: int, feature_size: int, location_dim: int):
     # Jitted: initialising op by op would dispatch every planner op eagerly (tens of seconds).
-    init = jax.jit(
-        lambda k, tokens, token_mask, g: agent.init(
-            k, tokens, token_mask, jnp.zeros((d, feature_size)), jnp.ones((d,), bool), jnp.zeros((location_dim,)), g
-        )["params"]
-    )
-    return init(key, episode.tokens, episode.token_mask, graph)
+    # Cached on the (hashable) agent and sizes, so that initialising the same model again in
+    # one process (a second run, a test) neither traces nor compiles it again.
+    def init(key, tokens, token_mask, graph):
+        views, view_mask = jnp.zeros((max_degree, feature_size)), jnp.ones((max_degree,), bool)
+        return agent.init(key, tokens, token_mask, views, view_mask, jnp.zeros((location_dim,)), graph)["params"]
+
+    return jax.jit(init)
