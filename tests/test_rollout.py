@@ -4,10 +4,12 @@ import functools
 
 import chex
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from egp_jax.agent import rollout as rollout_lib
+from egp_jax.agent import step as step_lib
 from egp_jax.agent.networks import PolicyKind
 from egp_jax.agent.rollout import Mode
 from egp_jax.agent.supervision import Supervision
@@ -183,6 +185,32 @@ def test_max_jump_hops_cuts_the_global_actions_to_neighbours():
         assert bool(hops.max() > 1) is jumps, hops
     out = jax.device_get(fn(params, batch, jax.random.key(0)))
     assert np.all(out.route_hops <= 1) and np.all(out.num_invalid_steps == 0)
+
+
+@pytest.mark.parametrize("rule", [
+    Supervision.GRAPH_NDTW,  # reads every gathered input: routes, their masks and distances, the current slot
+    pytest.param(Supervision.GRAPH_FURTHEST, marks=pytest.mark.slow),
+    pytest.param(Supervision.SHORTEST, marks=pytest.mark.slow),
+], ids=lambda r: r.value)
+def test_local_agent_routes_and_scores_its_actions_only(rule, monkeypatch):
+    """The local agent's known routes and supervision targets cover its D + 1 actions alone
+    (`step.routed_slots`): the same targets, choices and walks as routing every slot."""
+    _, sim_params, agent, params, batch = make_case(PolicyKind.LOCAL)
+    config = dataclasses.replace(CONFIG, supervision=rule)
+    assert sim_params.max_degree + 1 < config.capacity(sim_params.max_degree)[0]  # a real subset
+
+    def run():
+        fn = jax.jit(lambda p, b, k: rollout_lib.rollout(agent, p, config, sim_params, b, k, Mode.SAMPLE))
+        return jax.device_get(fn(params, batch, jax.random.key(1)))
+
+    actions_only = run()
+    monkeypatch.setattr(step_lib, "routed_slots", lambda ctx, graph, action_mask: jnp.arange(graph.max_nodes))
+    every_slot = run()
+    active = actions_only.active
+    assert active.sum() > BATCH and np.any(actions_only.target[active] != actions_only.action[active])
+    for field in ("target", "action", "active", "route_hops"):
+        np.testing.assert_array_equal(getattr(actions_only, field), getattr(every_slot, field), err_msg=field)
+    np.testing.assert_array_equal(actions_only.trajectory.viewpoint, every_slot.trajectory.viewpoint)
 
 
 # --- The top-K ranker (`RolloutConfig.ranker_loss`) ------------------------------------------------

@@ -10,8 +10,8 @@ function of one unbatched episode that a test or a benchmark can call by itself:
 3. `score_actions`: the planner over the graph for `PolicyKind.EGP` (frontier nodes, and the
    current node meaning STOP), or the local logits for `PolicyKind.LOCAL` (the current
    viewpoint's candidates, and STOP);
-4. `known_routes` and `supervision_target`: the route to every slot over the known graph, and
-   the imitation target (`egp_jax.agent.supervision`);
+4. `known_routes` and `supervision_target`: the route over the known graph to every slot the
+   policy may choose (`routed_slots`), and the imitation target (`egp_jax.agent.supervision`);
 5. `choose_action` and `walk`: sample (training, student forcing) or take the argmax
    (evaluation); STOP ends the episode, a graph jump walks the shortest known route to the
    chosen node, every hop a simulator step and a trajectory entry. The decoder updates of the
@@ -403,24 +403,53 @@ def score_actions(ctx: Context, graph: PlannerGraph, seen: Perception) -> tuple[
     return logits, action_mask
 
 
-def known_routes(ctx: Context, graph: PlannerGraph) -> tuple[jax.Array, jax.Array]:
-    """The shortest known route from the current node to every slot: slots [N, H] and masks
-    [N, H] (H = `config.route_hops`; see `graph.route`)."""
-    return jax.vmap(lambda t: graph_lib.route(graph, graph.current, t, ctx.config.route_hops))(
-        jnp.arange(graph.max_nodes))
+class KnownRoutes(NamedTuple):
+    """The shortest known routes from the current node to M slots (`known_routes`), what the
+    supervision target scores. Padding entries repeat the current slot (no hops)."""
+
+    slots: jax.Array  # [M] int32 the slots routed to, ascending
+    hops: jax.Array  # [M, H] int32 slots along each route (`graph.route`)
+    hop_mask: jax.Array  # [M, H] bool real hops
+
+
+def routed_slots(ctx: Context, graph: PlannerGraph, action_mask: jax.Array) -> jax.Array:
+    """[M] int32: the slots whose known routes a decision needs, ascending: every slot for
+    `PolicyKind.EGP` (any frontier node may be chosen; M = N), the valid actions for
+    `PolicyKind.LOCAL` (its candidates and the current node: M = D + 1, padded with the
+    current slot). The targets only ever pick a valid action, so scoring the local agent's
+    D + 1 actions instead of all N slots changes nothing but the cost: the nDTW target scores a
+    DTW along every routed slot's route, N x H x P a decision, 19x the local agent's share on
+    R4R (264 slots, 21 hops, paths of up to 17)."""
+    n = graph.max_nodes
+    if ctx.agent.config.policy is PolicyKind.EGP:
+        return jnp.arange(n, dtype=jnp.int32)
+    # The local agent's actions are distinct candidate slots and the current one: at most D + 1.
+    (slots,) = jnp.nonzero(action_mask, size=ctx.sim_params.max_degree + 1, fill_value=graph.current)
+    return slots.astype(jnp.int32)
+
+
+def known_routes(ctx: Context, graph: PlannerGraph, slots: jax.Array) -> KnownRoutes:
+    """The shortest known route from the current node to each of `slots` [M] (H =
+    `config.route_hops` hops; see `graph.route`)."""
+    hops, hop_mask = jax.vmap(lambda t: graph_lib.route(graph, graph.current, t, ctx.config.route_hops))(slots)
+    return KnownRoutes(slots=slots, hops=hops, hop_mask=hop_mask)
 
 
 def supervision_target(ctx: Context, carry: EpisodeCarry, graph: PlannerGraph, action_mask: jax.Array,
-                       routes: jax.Array, route_masks: jax.Array) -> jax.Array:
+                       routes: KnownRoutes) -> jax.Array:
     """Phase 4: the [] int32 slot the policy is trained toward (`config.supervision`; STOP for
-    an episode without a reference path)."""
+    an episode without a reference path), among the valid actions of `routes.slots` (which
+    hold every valid action and the current slot)."""
+    slots = routes.slots
     inputs = TargetInputs(
-        action_mask=action_mask, current=graph.current, node_viewpoint=graph.viewpoint,
-        route_distance=graph.route_distance[graph.current], route_viewpoints=graph.viewpoint[routes],
-        route_mask=route_masks, distances=ctx.sim_params.distances[carry.sim_state.scan], path=ctx.episode.path,
+        action_mask=action_mask[slots], current=jnp.argmax(slots == graph.current).astype(jnp.int32),
+        node_viewpoint=graph.viewpoint[slots], route_distance=graph.route_distance[graph.current][slots],
+        route_viewpoints=graph.viewpoint[routes.hops], route_mask=routes.hop_mask,
+        distances=ctx.sim_params.distances[carry.sim_state.scan], path=ctx.episode.path,
         path_mask=ctx.episode.path_mask, goal=ctx.episode.goal, dtw_row=carry.dtw_row,
     )
-    return jnp.where(ctx.episode.has_reference, supervision.target(ctx.config.supervision, inputs), graph.current)
+    target = slots[supervision.target(ctx.config.supervision, inputs)]
+    return jnp.where(ctx.episode.has_reference, target, graph.current)
 
 
 def ranker_template(agent: Agent, config: RolloutConfig, sim_params: SimParams) -> RankerRecord | None:
@@ -486,12 +515,14 @@ def decide(ctx: Context, carry: EpisodeCarry, step: jax.Array) -> tuple[EpisodeC
     seen = observe_and_embed(ctx, carry)
     graph = grow_graph(ctx, carry.graph, sim_state, seen, step)
     logits, action_mask = score_actions(ctx, graph, seen)
-    routes, route_masks = known_routes(ctx, graph)
+    routes = known_routes(ctx, graph, routed_slots(ctx, graph, action_mask))
     if cfg.max_jump_hops is not None:
-        near = jnp.sum(route_masks.astype(jnp.int32), axis=1) <= cfg.max_jump_hops
+        near = jnp.sum(routes.hop_mask.astype(jnp.int32), axis=1) <= cfg.max_jump_hops
+        # Slots not routed are no actions; the padding repeats the current slot (no hops: near).
+        near = jnp.ones((graph.max_nodes,), bool).at[routes.slots].set(near)
         action_mask = action_mask & (near | (jnp.arange(graph.max_nodes) == graph.current))
         logits = jnp.where(action_mask, logits, LARGE_NEGATIVE)
-    target = supervision_target(ctx, carry, graph, action_mask, routes, route_masks)
+    target = supervision_target(ctx, carry, graph, action_mask, routes)
     key, sample_key = jax.random.split(carry.key)
     action = choose_action(ctx, logits, sample_key)
     current = graph.current
@@ -502,7 +533,8 @@ def decide(ctx: Context, carry: EpisodeCarry, step: jax.Array) -> tuple[EpisodeC
     # A finished episode walks nothing (its result is discarded below): under vmap, its route
     # would otherwise lengthen the batch's early-exit loops. Stopping walks nothing either, so
     # only a walked jump leaves decoder updates due, and they commute with the selects below.
-    walked, pending = walk(ctx, moved, routes[action], route_masks[action] & (action != current) & active)
+    action_hops, action_hop_mask = graph_lib.route(graph, current, action, cfg.route_hops)
+    walked, pending = walk(ctx, moved, action_hops, action_hop_mask & (action != current) & active)
     stopped = moved._replace(sim_state=simulator.end(sim_state))
     new = select(stop, stopped, walked)
     # The decision budget is spent: the episode ends where it stands.
@@ -511,7 +543,7 @@ def decide(ctx: Context, carry: EpisodeCarry, step: jax.Array) -> tuple[EpisodeC
     record = DecisionRecord(
         logits=logits, action_mask=action_mask, action=action, target=target, active=active,
         stop=stop & active, num_nodes=jnp.sum(graph.node_mask.astype(jnp.int32)),
-        route_hops=jnp.where(stop | ~active, 0, jnp.sum(route_masks[action].astype(jnp.int32))),
+        route_hops=jnp.where(stop | ~active, 0, jnp.sum(action_hop_mask.astype(jnp.int32))),
         action_added=graph.step_added[action],
         ranker=ranker_record(ctx, carry, seen, graph) if _records_ranker(ctx.agent, cfg, ctx.sim_params) else None,
     )

@@ -54,6 +54,7 @@ from egp_jax.agent.rollout import Mode
 from egp_jax.config import Config
 from egp_jax.env import simulator
 from egp_jax.env.dataset import Dataset, load_dataset
+from egp_jax.planning import graph as graph_lib
 from egp_jax.planning.masking import masked_log_softmax
 from egp_jax.planning.planner import EGPPlanner
 from egp_jax.training import state as state_lib
@@ -676,11 +677,12 @@ def measure_breakdown(bench: Bench) -> dict[str, Any]:
     def score(p, g, text, e, seen):
         return step_lib.score_actions(context(p, e, text), g, seen)
 
-    def routes(p, g, text, e):
-        return step_lib.known_routes(context(p, e, text), g)
+    def routes(p, g, text, e, action_mask):
+        ctx = context(p, e, text)
+        return step_lib.known_routes(ctx, g, step_lib.routed_slots(ctx, g, action_mask))
 
-    def target(p, c, g, text, e, action_mask, hops, hop_mask):
-        return step_lib.supervision_target(context(p, e, text), c, g, action_mask, hops, hop_mask)
+    def target(p, c, g, text, e, action_mask, known):
+        return step_lib.supervision_target(context(p, e, text), c, g, action_mask, known)
 
     def walk(p, c, text, e, hops, hop_mask):
         return step_lib.walk_route(context(p, e, text), c, hops, hop_mask)
@@ -710,11 +712,11 @@ def measure_breakdown(bench: Bench) -> dict[str, Any]:
     seen = jax.jit(batched(observe))(params, carry, text, batch)
     graph = jax.jit(batched(grow))(params, carry, text, batch, seen)
     logits, action_mask = jax.jit(batched(score))(params, graph, text, batch, seen)
-    all_hops, all_masks = jax.jit(batched(routes))(params, graph, text, batch)
+    known = jax.jit(batched(routes))(params, graph, text, batch, action_mask)
     plan_context = jnp.concatenate([seen.out.h, seen.out.text_context], axis=-1)
     action = jnp.argmax(logits, axis=-1).astype(jnp.int32)
-    take = lambda x: jnp.take_along_axis(x, action[:, None, None], axis=1)[:, 0]  # noqa: E731
-    hops, hop_mask = take(all_hops), take(all_masks) & (action != graph.current)[:, None]
+    hops, hop_mask = jax.vmap(lambda g, a: graph_lib.route(g, g.current, a, cfg.route_hops))(graph, action)
+    hop_mask = hop_mask & (action != graph.current)[:, None]
     moved = carry._replace(graph=graph)
 
     pieces = {
@@ -722,9 +724,9 @@ def measure_breakdown(bench: Bench) -> dict[str, Any]:
         "observe and embed": (batched(observe), (params, carry, text, batch)),
         "grow the graph": (batched(grow), (params, carry, text, batch, seen)),
         "score the actions (planner)": (batched(score), (params, graph, text, batch, seen)),
-        "known routes to every slot": (batched(routes), (params, graph, text, batch)),
+        "known routes to every slot": (batched(routes), (params, graph, text, batch, action_mask)),
         "supervision target (given routes)": (batched(target), (params, carry, graph, text, batch, action_mask,
-                                                               all_hops, all_masks)),
+                                                               known)),
         "walk, moves only": (batched(walk_moves_only), (params, moved, text, batch, hops, hop_mask)),
         "walk, moves + decoder updates": (batched(walk), (params, moved, text, batch, hops, hop_mask)),
         "decision_step (all of the above)": (batched(whole), (params, carry, text, batch)),
