@@ -89,13 +89,18 @@ R2R_CPU = replace(
 )
 
 # R4R from real R2R (`egp r4r` into `data/r4r/R4R/`, the real graphs and vocabulary beside it),
-# 20 decisions as the original code's R4R setting.
+# 20 decisions as the original code's R4R setting. The graph is held in 128 node / 256 edge
+# slots instead of the never-overflowing bound (254 / 506, which assumes degree 13 everywhere):
+# `python -m experiments.bench.capacity --config r4r_cpu` measured at most 100 nodes and 166
+# edges for an explorer that visits, every decision, the frontier node revealing the most new
+# nodes (700 starts over the scans; mean degree 4.1). An overflow is flagged and counted. Both
+# agents' train steps are about 1.3x faster than at the bound (measured 2026-12-17).
 R4R_CPU = replace(
     R2R_CPU,
     name="r4r_cpu",
     data=DataConfig(data_dir="data/r4r", connectivity_dir="../shared/data/connectivity",
                     vocab="../shared/data/vocab/train_vocab.txt", dataset="R4R", features="none"),
-    rollout=replace(R2R_CPU.rollout, max_decisions=20),
+    rollout=replace(R2R_CPU.rollout, max_decisions=20, max_nodes=128, max_edges=256),
 )
 
 TINY = Config(

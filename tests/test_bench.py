@@ -183,3 +183,16 @@ def test_step_profile_splits_a_train_step_into_its_parts(shared_data, tmp_path):
     for part in ("planner GNN_L", "planner GNN_P", "decoder, decisions", "instruction encoder"):
         for direction in ("forward", "backward"):
             assert parts.get(f"{direction:8s} {part}", 0.0) > 0, (direction, part)
+
+
+def test_capacity_probe_counts_the_greedy_explorers_graph():
+    """`experiments.bench.capacity`: each decision visits the frontier node revealing the most
+    new nodes; a visited-visited pair holds two edges (forward, backward), a frontier one."""
+    from experiments.bench.capacity import greedy_explorer
+
+    # A star 0 - {1, 2, 3}, and 3 - {4, 5}.
+    neighbors = [{1, 2, 3}, {0}, {0}, {0, 4, 5}, {3}, {3}]
+    assert greedy_explorer(neighbors, 1, 0) == (2, 1)
+    assert greedy_explorer(neighbors, 1, 1) == (4, 2 + 1 + 1)  # 0 visited: 1-0 twice, 0-2, 0-3
+    assert greedy_explorer(neighbors, 1, 2) == (6, 2 + 1 + 2 + 1 + 1)  # 3 (two new) before 2 (none)
+    assert greedy_explorer(neighbors, 1, 9) == (6, 10)  # every node visited: five pairs, two edges each

@@ -125,16 +125,20 @@ def furthest_target(x: TargetInputs) -> jax.Array:
 
 
 def ndtw_target(x: TargetInputs) -> jax.Array:
-    def score(route_vp, route_mask):
-        def hop(row, inputs):
-            vp, real = inputs
-            extended = dtw_extend(row, x.distances[vp, x.path], x.path_mask)
-            return jax.tree.map(lambda a, b: jnp.where(real, a, b), extended, row), None
+    num_slots = x.route_viewpoints.shape[0]
 
-        row, _ = jax.lax.scan(hop, x.dtw_row, (route_vp, route_mask))
-        return ndtw_from_row(row, x.path_mask)
+    def hop(j, rows):  # every slot's row extended by its route's hop j (where it has one)
+        real = x.route_mask[:, j]
+        extended = jax.vmap(lambda row, vp: dtw_extend(row, x.distances[vp, x.path], x.path_mask))(
+            rows, x.route_viewpoints[:, j])
+        return jax.tree.map(lambda a, b: jnp.where(real[:, None], a, b), extended, rows)
 
-    scores = jax.vmap(score)(x.route_viewpoints, x.route_mask)  # [N]; the current node: no hops
+    rows = jax.tree.map(lambda a: jnp.broadcast_to(a, (num_slots,) + a.shape), x.dtw_row)
+    # A route's hops are a prefix of its H entries, so the loop stops after the longest route
+    # (a while loop: early decisions, whose routes are short, do not pay for H hops).
+    longest = jnp.max(jnp.sum(x.route_mask.astype(jnp.int32), axis=1))
+    rows = jax.lax.fori_loop(0, longest, hop, rows)
+    scores = jax.vmap(lambda row: ndtw_from_row(row, x.path_mask))(rows)  # [N]; the current node: no hops
     # Ties (common off the reference) go to the shorter route; 1e-4 / metre is far below any
     # nDTW difference that a real hop makes.
     return _pick(scores - 1e-4 * x.route_distance, x.action_mask, x.current)

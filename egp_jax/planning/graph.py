@@ -633,10 +633,17 @@ def route(
         & (graph.route_distance[jnp.clip(source, 0, n - 1), jnp.clip(target, 0, n - 1)] < NO_ROUTE)
     )
 
-    def hop(at, _):
-        active = known & (at != target)
-        nxt = graph.route_next[at, target]
-        return jnp.where(active, nxt, at), (jnp.where(active, nxt, target), active)
+    def walking(state):
+        i, at, _, _ = state
+        return (i < max_hops) & known & (at != target)
 
-    _, (hops, hop_mask) = jax.lax.scan(hop, jnp.clip(source, 0, n - 1), None, length=max_hops)
+    def hop(state):
+        i, at, hops, hop_mask = state
+        nxt = graph.route_next[at, target]
+        return i + 1, nxt, hops.at[i].set(nxt), hop_mask.at[i].set(True)
+
+    # A while loop, not a scan over `max_hops`: a route stops at its target (under vmap, the
+    # longest route of the batch), and the rest stays padding.
+    start = (0, jnp.clip(source, 0, n - 1), jnp.full((max_hops,), target), jnp.zeros((max_hops,), bool))
+    _, _, hops, hop_mask = jax.lax.while_loop(walking, hop, start)
     return hops.astype(jnp.int32), hop_mask
