@@ -70,7 +70,9 @@ class RolloutConfig:
     `lax.while_loop`s that stop once no episode needs another one. Sampled (training) rollouts
     must scan their decisions (reverse mode needs a fixed trip count) but run each decision's
     route updates in batch-level rounds, only as many as the batch needs, with a hand-written
-    VJP (`_batch_route_updates`). Off, every slot is scanned.
+    VJP (`_batch_route_updates`). Off, every slot is scanned. (Within a decision, the known
+    routes and the nDTW target always stop after the longest route: integer work that no
+    gradient passes through.)
 
     `capacity_chunks` > 1 scans a sampled rollout's decisions in that many groups, each with the
     graph in only as many slots as it can fill by then (`decision_chunks`): the early decisions'

@@ -1138,6 +1138,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--hang-timeout", type=float, default=300.0,
                         help="seconds without a finished measurement before restarting (XLA hangs)")
     parser.add_argument("--resume", action="store_true", help=f"reuse the finished sections in <out>/{PARTIAL_FILE}")
+    parser.add_argument("--presets", default=None, metavar="EGP,LOCAL",
+                        help="the two presets whose train steps the presets section alternates (default synth,synth_local)")
     parser.add_argument("--attempt", type=int, default=1, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     global _WATCHDOG
@@ -1151,6 +1153,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     settings = quick_settings() if args.quick else full_settings()
     if args.quick:  # the quick presets' data goes with the quick results, not into the repository
         settings = dataclasses.replace(settings, preset_data_dir=str(pathlib.Path(args.out) / "synth_small"))
+    if args.presets is not None:
+        pair = tuple(name for name in args.presets.split(",") if name)
+        if len(pair) != 2:
+            parser.error(f"--presets takes two presets (EGP,LOCAL), got {args.presets!r}")
+        for name in pair:
+            configs.get(name)  # an unknown name fails here, listing the valid ones
+        settings = dataclasses.replace(settings, preset_pair=pair)
     sections = tuple(s for s in args.sections.split(",") if s)
     try:
         results = run(settings, pathlib.Path(args.out), pathlib.Path(args.data), sections, resume=args.resume)
