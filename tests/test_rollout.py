@@ -199,13 +199,12 @@ def test_local_agent_routes_and_scores_its_actions_only(rule, monkeypatch):
     config = dataclasses.replace(CONFIG, supervision=rule)
     assert sim_params.max_degree + 1 < config.capacity(sim_params.max_degree)[0]  # a real subset
 
-    def run():
-        fn = jax.jit(lambda p, b, k: rollout_lib.rollout(agent, p, config, sim_params, b, k, Mode.SAMPLE))
+    def run(fn):
         return jax.device_get(fn(params, batch, jax.random.key(1)))
 
-    actions_only = run()
+    actions_only = run(_rollout_fn(PolicyKind.LOCAL, config, Mode.SAMPLE))  # nDTW: the `rolled` fixture's program
     monkeypatch.setattr(step_lib, "routed_slots", lambda ctx, graph, action_mask: jnp.arange(graph.max_nodes))
-    every_slot = run()
+    every_slot = run(jax.jit(lambda p, b, k: rollout_lib.rollout(agent, p, config, sim_params, b, k, Mode.SAMPLE)))
     active = actions_only.active
     assert active.sum() > BATCH and np.any(actions_only.target[active] != actions_only.action[active])
     for field in ("target", "action", "active", "route_hops"):
