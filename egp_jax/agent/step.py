@@ -420,8 +420,8 @@ def routed_slots(ctx: Context, graph: PlannerGraph, action_mask: jax.Array) -> j
     `PolicyKind.LOCAL` (its candidates and the current node: M = D + 1, padded with the
     current slot). The targets only ever pick a valid action, so scoring the local agent's
     D + 1 actions instead of all N slots changes nothing but the cost: the nDTW target scores a
-    DTW along every routed slot's route, N x H x P a decision, 19x the local agent's share on
-    R4R (264 slots, 21 hops, paths of up to 17)."""
+    DTW along every routed slot's route, N x H x P a decision: on R4R at the never-overflowing
+    capacity (254 slots, 21 hops, paths of up to 17), 18x the local agent's share."""
     n = graph.max_nodes
     if ctx.agent.config.policy is PolicyKind.EGP:
         return jnp.arange(n, dtype=jnp.int32)
