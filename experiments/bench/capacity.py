@@ -7,8 +7,9 @@ supervision at every decision. This measures what the scans allow instead: from 
 random viewpoints of every scan, a greedy explorer visits, at each of the preset's decisions, the
 frontier node that reveals the most new nodes (a jumping agent may visit any frontier node), and
 the graph's nodes and edges are counted as the agent's graph counts them (a visited-visited pair
-holds two edges, a visited-frontier pair one; every neighbour enters, as with top-K >= the degree). A preset may hold its graph in fewer slots than the
-bound; an episode that overflows them is flagged and counted (`num_graph_overflow`), never silent.
+holds two edges, a visited-frontier pair one; every neighbour enters, as with top-K >= the
+degree). A preset may hold its graph in fewer slots than the bound; an episode that overflows
+them is flagged and counted (`num_graph_overflow`), never silent.
 
     python -m experiments.bench.capacity --config r4r_cpu [--starts 10] [--out runs/bench/capacity.json]
 """
