@@ -47,7 +47,7 @@ def shared_data() -> pathlib.Path:
 # cache; seconds per file): only the order depends on this list, never what runs.
 HEAVIEST_FIRST = (
     "test_rollout_drivers.py",  # ~210 s
-    "test_results.py",  # ~190 s
+    "test_results.py",  # ~130 s
     "test_rollout.py",  # ~160 s
     "test_train.py",  # ~120 s
     "test_evaluate.py",  # ~80 s

@@ -2,10 +2,7 @@
 import json
 import os
 import pathlib
-import subprocess
-import sys
 import tempfile
-import textwrap
 
 import pytest
 
@@ -14,7 +11,6 @@ from egp_jax.training import parallel, runs, train
 from egp_jax.training import state as state_lib
 from experiments import results
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
 XLA_CACHE = os.environ.get("EGP_TEST_XLA_CACHE", os.path.join(tempfile.gettempdir(), "egp_jax_test_xla_cache"))
 xla_setup.enable_compilation_cache(XLA_CACHE)
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -193,30 +189,35 @@ def test_the_report_shows_how_often_top_k_dropped_the_next_reference_neighbour(f
     assert row and row[0].rstrip().endswith("| 12.5 ± 0.0 |"), text
 
 
-def test_a_table_killed_mid_row_resumes_to_the_same_result(finished, data_dir, tmp_path):
-    """SIGKILL while the trained row saves its last checkpoint; the next call resumes the run
-    from the checkpoint before and records what the uninterrupted table recorded."""
+def test_a_table_killed_mid_row_resumes_to_the_same_result(finished, data_dir, tmp_path, monkeypatch):
+    """The trained row dies while it saves its last checkpoint; the next call resumes the run
+    from the checkpoint before and records what the uninterrupted table recorded.
+
+    The death is an exception raised in-process where the save would commit, so that this test
+    reuses the fixture's compiles (a subprocess traces everything again: ~60 s of the suite). That
+    a real SIGKILL at the same point leaves the same damaged step, and that training resumes past
+    it, is `test_train.test_killed_run_resumes_past_a_partial_checkpoint`'s subject.
+    """
+    from egp_jax.training import checkpoint
+
     base, _ = finished
-    driver = textwrap.dedent("""
-        import os, pathlib, signal, sys
-        from egp_jax.training import checkpoint, train
-        from experiments import results
-        from egp_jax import xla_setup
-        xla_setup.enable_compilation_cache(sys.argv[3])
-        write = checkpoint.write_integrity
-        def write_or_die(step_dir, info):
-            if step_dir.parent.name == checkpoint.LATEST_DIR and step_dir.name == "8":
-                os.kill(os.getpid(), signal.SIGKILL)
-            write(step_dir, info)
-        checkpoint.write_integrity = write_or_die
-        out = pathlib.Path(sys.argv[2])
-        results.run_table(results.get_table("tiny"), out=out / "runs", record=out / "docs", data_dir=sys.argv[1],
-                          progress=False)
-    """)
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.run([sys.executable, "-c", driver, str(data_dir), str(tmp_path), XLA_CACHE], env=env,
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == -9, proc.stderr[-3000:]
+
+    class Killed(BaseException):
+        """Not an Exception: nothing in the runner may catch it, as nothing can catch a SIGKILL."""
+
+    write = checkpoint.write_integrity
+
+    def write_or_die(step_dir, info):
+        if step_dir.parent.name == checkpoint.LATEST_DIR and step_dir.name == "8":
+            raise Killed
+        write(step_dir, info)
+
+    monkeypatch.setattr(checkpoint, "write_integrity", write_or_die)
+    with pytest.raises(Killed):
+        results.run_table(results.get_table("tiny"), out=tmp_path / "runs", record=tmp_path / "docs",
+                          data_dir=str(data_dir), progress=False)
+    monkeypatch.setattr(checkpoint, "write_integrity", write)
+    assert checkpoint.verify(tmp_path / "runs" / "tiny" / "tiny" / "seed0" / checkpoint.LATEST_DIR / "8")[0] is not None
     partial = json.loads((tmp_path / "docs" / "tiny" / "results.json").read_text())
     assert set(partial["seeds"]) == {"random/seed0"}  # the finished row was recorded before the kill
     results.run_table(results.get_table("tiny"), out=tmp_path / "runs", record=tmp_path / "docs",
