@@ -267,23 +267,28 @@ def walk(ctx: Context, carry: EpisodeCarry, hops: jax.Array, hop_mask: jax.Array
     ([num_route_updates] hops; the carry's decoder already holds the last hop's feature)."""
     graph = carry.graph
 
-    def one_hop(c: EpisodeCarry, inputs):
+    # The scan carries only what a hop changes: carrying (and `select`ing) the whole episode
+    # carry would make reverse mode keep a node-table-sized mask per hop for the unchanged
+    # graph (R4R: ~100 MB of residuals a chunk), for the same values and gradients.
+    def one_hop(c: tuple[SimState, jax.Array, Trajectory, DtwRow], inputs):
         slot, real = inputs
-        obs = simulator.observe(ctx.sim_params, c.sim_state)
+        state, _, trajectory, dtw_row = c
+        obs = simulator.observe(ctx.sim_params, state)
         target_vp = graph.viewpoint[slot]
         k = jnp.argmax(obs.candidate_mask & (obs.candidates == target_vp))
         action_feature = candidate_inputs(obs)[k]
-        sim_state = simulator.step(ctx.sim_params, c.sim_state, target_vp)
-        traj = trajectory_lib.append(c.trajectory, sim_state)
-        dtw_row = supervision.dtw_extend(
-            c.dtw_row, ctx.sim_params.distances[sim_state.scan, sim_state.viewpoint, ctx.episode.path],
-            ctx.episode.path_mask,
+        sim_state = simulator.step(ctx.sim_params, state, target_vp)
+        new = (
+            sim_state, action_feature, trajectory_lib.append(trajectory, sim_state),
+            supervision.dtw_extend(dtw_row, ctx.sim_params.distances[sim_state.scan, sim_state.viewpoint,
+                                                                     ctx.episode.path], ctx.episode.path_mask),
         )
-        decoder = c.decoder.replace(prev_action=action_feature)
-        new = c._replace(sim_state=sim_state, decoder=decoder, trajectory=traj, dtw_row=dtw_row)
         return select(real, new, c), (sim_state, action_feature)
 
-    carry, (states, features) = jax.lax.scan(one_hop, carry, (hops, hop_mask))
+    start = (carry.sim_state, carry.decoder.prev_action, carry.trajectory, carry.dtw_row)
+    (sim_state, prev_action, trajectory, dtw_row), (states, features) = jax.lax.scan(one_hop, start, (hops, hop_mask))
+    carry = carry._replace(sim_state=sim_state, decoder=carry.decoder.replace(prev_action=prev_action),
+                           trajectory=trajectory, dtw_row=dtw_row)
     num_updates = ctx.config.num_route_updates
     # Intermediate hops are those followed by another real hop (masks are prefixes); take the
     # last `num_updates` of them, in walking order.
