@@ -55,6 +55,9 @@ class Config:
     max_checkpoints: int = 2
     seed: int = 0
     devices: int = 1  # data-parallel devices (0 = all visible)
+    # The validation metric (a summary key of the score split) that picks the best checkpoint:
+    # SPL for R2R-style goal reaching, nDTW for R4R, whose paths are judged by their fidelity.
+    select_metric: str = "spl"
 
 
 def _encode(value: Any) -> Any:

@@ -44,8 +44,11 @@ R2R = Config(
     checkpoint_every=1000,
 )
 
+# R4R checkpoints are chosen by nDTW: its long, winding references are scored by how faithfully
+# they are followed (a short cut to the goal has high SPL and low nDTW).
 R4R = replace(
-    R2R, name="r4r", data=replace(R2R.data, dataset="R4R"), rollout=replace(R2R.rollout, max_decisions=20)
+    R2R, name="r4r", data=replace(R2R.data, dataset="R4R"), rollout=replace(R2R.rollout, max_decisions=20),
+    select_metric="ndtw",
 )
 
 # The embedded default is sized for a 2-core CPU (`make train` in under 20 minutes): every
@@ -101,6 +104,7 @@ R4R_CPU = replace(
     data=DataConfig(data_dir="data/r4r", connectivity_dir="../shared/data/connectivity",
                     vocab="../shared/data/vocab/train_vocab.txt", dataset="R4R", features="none"),
     rollout=replace(R2R_CPU.rollout, max_decisions=20, max_nodes=128, max_edges=256),
+    select_metric="ndtw",
 )
 
 TINY = Config(

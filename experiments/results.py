@@ -7,8 +7,9 @@
 A table (`TABLES`) is a list of rows on one dataset: reference agents (evaluated per seed) and
 trained presets (`egp_jax.presets`, with overrides). For each trained row and seed the
 runner trains into `runs/results/<table>/<row>/seed<s>` and extends the run until it has
-converged: the best validation SPL on the table's score split (val_unseen) lies in the first
-three quarters of the evaluations so far (`converged`), growing the budget by `Budget.growth`
+converged: the best validation score on the table's score split (val_unseen; the rows'
+`select_metric`: SPL, nDTW on R4R) lies in the first three quarters of the evaluations so far
+(`converged`), growing the budget by `Budget.growth`
 up to `Budget.max_iterations`. It then restores the best checkpoint, evaluates it on the
 table's whole splits (greedy; submission files in the run's `eval/`) and records the result.
 
@@ -108,7 +109,7 @@ class Table:
 
     @property
     def score_split(self) -> str:
-        """The split whose SPL picks the best checkpoint (as `train` does)."""
+        """The split whose `select_metric` picks the best checkpoint (as `train` does)."""
         return SCORE_SPLIT if SCORE_SPLIT in self.splits else self.splits[-1]
 
     def row(self, name: str) -> Row:
@@ -294,7 +295,7 @@ FINGERPRINT_SKIP = (
 )
 # Config fields added after rows were recorded, with the value every earlier run had: at that
 # value a field is left out of the fingerprint, so that adding a field keeps the records valid.
-FINGERPRINT_LATER_FIELDS = {"rollout.max_jump_hops": None, "rollout.ranker_loss": None}
+FINGERPRINT_LATER_FIELDS = {"rollout.max_jump_hops": None, "rollout.ranker_loss": None, "select_metric": "spl"}
 
 
 def fingerprint(cfg: Config) -> str:
@@ -308,6 +309,18 @@ def fingerprint(cfg: Config) -> str:
 
 def row_fingerprint(table: Table, row: Row, seed: int, data_dir: str | None) -> str:
     return fingerprint(row_config(table, row, seed, data_dir)) if row.trained else f"reference-{row.reference}"
+
+
+SELECT_NAMES = {"spl": "SPL", "ndtw": "nDTW", "sdtw": "SDTW", "cls": "CLS", "success_rate": "SR"}
+
+
+def select_metric(table: Table) -> str:
+    """The metric that picks its trained rows' best checkpoints (their configs' `select_metric`,
+    one for the whole table, so that its rows are compared alike)."""
+    found = {row_config(table, r, 0).select_metric for r in table.rows if r.trained and r.table is None}
+    if len(found) > 1:
+        raise ValueError(f"table {table.name!r}: its rows select checkpoints by different metrics {sorted(found)}")
+    return found.pop() if found else "spl"
 
 
 def machine() -> dict[str, Any]:
@@ -442,21 +455,22 @@ def _metrics_of(summary: dict) -> dict[str, float]:
     return {key: float(summary[key]) for _, key, _ in METRICS if key in summary}
 
 
-def best_evaluation(curve: list[dict], max_step: float = math.inf, split: str = SCORE_SPLIT) -> dict | None:
-    """The evaluation with the highest `split` SPL among those at `step <= max_step`
-    (ties: the earliest)."""
+def best_evaluation(curve: list[dict], max_step: float = math.inf, split: str = SCORE_SPLIT,
+                    metric: str = "spl") -> dict | None:
+    """The evaluation with the highest `split` `metric` (a run's `select_metric`) among those at
+    `step <= max_step` (ties: the earliest)."""
     best = None
     for point in curve:
         if point["step"] <= max_step and split in point["eval"]:
-            if best is None or point["eval"][split]["spl"] > best["eval"][split]["spl"]:
+            if best is None or point["eval"][split][metric] > best["eval"][split][metric]:
                 best = point
     return best
 
 
-def converged(curve: list[dict], split: str = SCORE_SPLIT) -> bool:
-    """Whether the `split` SPL stopped improving over the last quarter of the run: its best
+def converged(curve: list[dict], split: str = SCORE_SPLIT, metric: str = "spl") -> bool:
+    """Whether the `split` `metric` stopped improving over the last quarter of the run: its best
     evaluation lies within the first `CONVERGED_FRACTION` of the steps trained."""
-    best = best_evaluation(curve, split=split)
+    best = best_evaluation(curve, split=split, metric=metric)
     return best is not None and best["step"] <= CONVERGED_FRACTION * curve[-1]["step"]
 
 
@@ -484,13 +498,14 @@ def train_to_convergence(cfg: Config, run_dir: pathlib.Path, budget: Budget, pro
         if last_eval < iterations or not (run_dir / "eval").is_dir():
             train.train(cfg, run_dir=run_dir, resume=True, progress=progress)
         curve = eval_curve(runs.read_events(run_dir))
-        if converged(curve, split):
+        if converged(curve, split, cfg.select_metric):
             return {"converged": True, "iterations": iterations, "seconds": time.time() - start}
         grown = next_budget(budget, iterations, cfg.eval_every)
         if grown is None:
             print(f"{run_dir}: not converged at the cap of {iterations} iterations", file=sys.stderr)
             return {"converged": False, "iterations": iterations, "seconds": time.time() - start}
-        print(f"{run_dir}: best {split} SPL in the last quarter; extending to {grown} iterations", file=sys.stderr)
+        print(f"{run_dir}: best {split} {cfg.select_metric} in the last quarter; extending to {grown} iterations",
+              file=sys.stderr)
         iterations = grown
 
 
@@ -721,7 +736,8 @@ def summarize(table: Table, records: Records) -> dict:
         equal = {"budget_seconds": budget_s, "rows": {}}
         for r in trained:
             max_step = budget_s / rows_out[r.name]["step_seconds"]
-            picks = [best_evaluation(rec["curve"], max_step, table.score_split) for rec in records.current(r)]
+            picks = [best_evaluation(rec["curve"], max_step, table.score_split, select_metric(table))
+                     for rec in records.current(r)]
             equal["rows"][r.name] = {
                 "max_step": max_step, "steps": [p["step"] for p in picks],
                 "metrics": _metric_stats(picks, table.splits, lambda p, split: p["eval"][split]),
@@ -774,7 +790,8 @@ def format_report(table: Table, records: Records, summary: dict) -> str:
         return (f"{_seeds(len(r['seeds']))}{paper}; best at step {r['best_step'][0]:.0f} ± {r['best_step'][1]:.0f} of "
                 f"{r['iterations']}{time_s}; {conv_flags}")
 
-    block(f"At convergence (each seed's best checkpoint by {table.score_split} SPL)", conv, conv_extra)
+    block(f"At convergence (each seed's best checkpoint by {table.score_split} "
+          f"{SELECT_NAMES[select_metric(table)]})", conv, conv_extra)
     eq = summary["equal_time"]
     if eq is not None:
         lines.append(f"Equal training time: {eq['budget_seconds'] / 60:.1f} min of training per agent "
@@ -890,12 +907,14 @@ def plot_table(table: Table, records: Records, summary: dict, out_path: pathlib.
 
 
 def plot_curves(table: Table, records: Records, summary: dict, out_path: pathlib.Path) -> pathlib.Path:
-    """Score-split SPL of every trained seed against iterations and against training time."""
+    """Score-split selection metric (`select_metric`) of every trained seed against iterations
+    and against training time."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    metric = select_metric(table)
     fig, (ax_it, ax_t) = plt.subplots(1, 2, figsize=(10, 3.8))
     for i, row in enumerate(table.rows):
         if not row.trained:
@@ -903,7 +922,7 @@ def plot_curves(table: Table, records: Records, summary: dict, out_path: pathlib
         step_s = summary["rows"][row.name].get("step_seconds")
         for rec in records.current(row):
             steps = np.array([p["step"] for p in rec["curve"]])
-            spl = np.array([100 * p["eval"][table.score_split]["spl"] for p in rec["curve"]])
+            spl = np.array([100 * p["eval"][table.score_split][metric] for p in rec["curve"]])
             label = row.label if rec["seed"] == 0 else None
             ax_it.plot(steps, spl, color=f"C{i}", lw=1, marker="o", ms=2, alpha=0.8, label=label)
             seconds = steps * step_s if step_s else np.array([p["train_s"] for p in rec["curve"]])
@@ -911,7 +930,7 @@ def plot_curves(table: Table, records: Records, summary: dict, out_path: pathlib
     ax_it.set_xlabel("iterations")
     ax_t.set_xlabel("training time, min (iterations × step time measured side by side)")
     for ax in (ax_it, ax_t):
-        ax.set_ylabel(f"{table.score_split} SPL, %")
+        ax.set_ylabel(f"{table.score_split} {SELECT_NAMES[metric]}, %")
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:  # no trained seed reported yet: no legend
             ax.legend(fontsize=7)

@@ -37,6 +37,18 @@ def test_best_evaluation_takes_the_earliest_of_ties_and_respects_the_step_limit(
     assert results.best_evaluation(curve, max_step=50) is None
 
 
+def test_the_selection_metric_picks_the_best_evaluation_and_r4r_selects_by_ndtw():
+    curve = [{"step": 100, "eval": {"val_unseen": {"spl": 0.3, "ndtw": 0.5}}},
+             {"step": 200, "eval": {"val_unseen": {"spl": 0.2, "ndtw": 0.6}}}]
+    assert results.best_evaluation(curve)["step"] == 100
+    assert results.best_evaluation(curve, metric="ndtw")["step"] == 200
+    assert results.converged(curve) and not results.converged(curve, metric="ndtw")  # best at 200 of 200
+    later = curve + [{"step": 400, "eval": {"val_unseen": {"spl": 0.1, "ndtw": 0.1}}}]
+    assert results.converged(later, metric="ndtw")
+    assert results.select_metric(results.get_table("r4r_novision")) == "ndtw"
+    assert results.select_metric(results.get_table("main")) == "spl"
+
+
 @pytest.mark.parametrize("trained, expected", [(3000, 4600), (4000, 6000), (8800, 9000), (9000, None)])
 def test_budget_grows_in_evaluation_multiples_up_to_the_cap(trained, expected):
     assert results.next_budget(results.Budget(3000, 9000), trained, eval_every=200) == expected

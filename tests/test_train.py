@@ -278,6 +278,12 @@ def test_existing_run_needs_resume(full_run, data_dir):
         train.train(tiny_config(data_dir), run_dir=run_dir, progress=False)
 
 
+def test_an_unknown_selection_metric_is_refused_before_anything_is_written(data_dir, tmp_path):
+    with pytest.raises(ValueError, match="select_metric='nope' is not one of spl, ndtw"):
+        train.train(tiny_config(data_dir, select_metric="nope"), run_dir=tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()
+
+
 def test_resume_refuses_a_different_model(full_run, data_dir):
     run_dir, _ = full_run
     cfg = tiny_config(data_dir, optim=OptimConfig(learning_rate=1e-2))

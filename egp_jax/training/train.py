@@ -3,7 +3,7 @@
 `train` restores or initialises the train state (`egp_jax.training.state`), runs the jitted
 step, and at its intervals logs the step metrics, evaluates the validation splits (greedy, whole
 splits unless `data.max_eval_episodes`) and saves checkpoints, the latest and the best by the
-score split's SPL. A run folder (default `runs/<config name>`; files in
+score split's `select_metric` (SPL unless the config says otherwise). A run folder (default `runs/<config name>`; files in
 `egp_jax.training.runs`) never loses what it has: a run is resumed from its newest intact
 checkpoint and replays exactly the steps an uninterrupted run takes.
 """
@@ -40,7 +40,8 @@ from egp_jax.training.state import (
     make_train_step,
 )
 
-BEST_SPLIT = "val_unseen"  # the best checkpoint is chosen by this split's SPL when it is evaluated
+BEST_SPLIT = "val_unseen"  # the best checkpoint is chosen on this split when it is evaluated
+SELECT_METRICS = ("spl", "ndtw", "sdtw", "cls", "success_rate")  # valid `Config.select_metric`s
 # Fields that may change when a run is resumed: the schedule, the hardware and how the rollout
 # is computed (each choice gives the same outputs and gradients, tested), not the model, the
 # data or the optimisation, which would make the resumed run a different run.
@@ -177,9 +178,11 @@ def train(
     Raises:
       ValueError: the folder already holds checkpoints and `resume` is off; a resumed run whose
         config differs in a field outside `RESUMABLE_CHANGES`; a batch size that does not split
-        over the devices.
+        over the devices; an unknown `select_metric`.
       DataError: see `prepare_dataset`.
     """
+    if cfg.select_metric not in SELECT_METRICS:
+        raise ValueError(f"select_metric={cfg.select_metric!r} is not one of {', '.join(SELECT_METRICS)}")
     run_dir = pathlib.Path(run_dir if run_dir is not None else pathlib.Path("runs") / cfg.name)
     cfg, dataset = _open_run(cfg, run_dir, resume, generate_data, progress)
     mesh = parallel.make_mesh(cfg.devices)
@@ -302,7 +305,8 @@ class _Hooks:
         self.window = _Window()
 
     def evaluate(self, done: int, train_state: TrainState) -> None:
-        """Evaluates the validation splits; a new best score-split SPL saves the best checkpoint."""
+        """Evaluates the validation splits; a new best score-split `select_metric` saves the best
+        checkpoint."""
         since = time.perf_counter()
         self.last_results = _evaluate(self.agent, self.cfg, train_state, self.dataset, self.mesh, self.key)
         self.log(_eval_event(done, time.perf_counter() - self.t0, self.last_results))
@@ -310,9 +314,11 @@ class _Hooks:
         s = self.last_results[split].summary
         self.postfix.update(SR=f"{100 * s['success_rate']:.1f}", SPL=f"{100 * s['spl']:.1f}")
         self.bar.set_postfix(self.postfix)
-        if s["spl"] > self.best["score"]:
-            self.ckpts.best.save(done, train_state, {"score": s["spl"], "split": split, "time": time.time()})
-            self.best = {"step": done, "score": s["spl"], "split": split}
+        metric = self.cfg.select_metric
+        if s[metric] > self.best["score"]:
+            self.ckpts.best.save(done, train_state, {"score": s[metric], "metric": metric, "split": split,
+                                                     "time": time.time()})
+            self.best = {"step": done, "score": s[metric], "split": split}
         self.window.exclude(since)  # evaluation time is not training throughput
 
     def close(self) -> None:
