@@ -311,9 +311,6 @@ def row_fingerprint(table: Table, row: Row, seed: int, data_dir: str | None) -> 
     return fingerprint(row_config(table, row, seed, data_dir)) if row.trained else f"reference-{row.reference}"
 
 
-SELECT_NAMES = {"spl": "SPL", "ndtw": "nDTW", "sdtw": "SDTW", "cls": "CLS", "success_rate": "SR"}
-
-
 def select_metric(table: Table) -> str:
     """The metric that picks its trained rows' best checkpoints (their configs' `select_metric`,
     one for the whole table, so that its rows are compared alike)."""
@@ -791,7 +788,7 @@ def format_report(table: Table, records: Records, summary: dict) -> str:
                 f"{r['iterations']}{time_s}; {conv_flags}")
 
     block(f"At convergence (each seed's best checkpoint by {table.score_split} "
-          f"{SELECT_NAMES[select_metric(table)]})", conv, conv_extra)
+          f"{train.SELECT_METRICS[select_metric(table)]})", conv, conv_extra)
     eq = summary["equal_time"]
     if eq is not None:
         lines.append(f"Equal training time: {eq['budget_seconds'] / 60:.1f} min of training per agent "
@@ -930,7 +927,7 @@ def plot_curves(table: Table, records: Records, summary: dict, out_path: pathlib
     ax_it.set_xlabel("iterations")
     ax_t.set_xlabel("training time, min (iterations × step time measured side by side)")
     for ax in (ax_it, ax_t):
-        ax.set_ylabel(f"{table.score_split} {SELECT_NAMES[metric]}, %")
+        ax.set_ylabel(f"{table.score_split} {train.SELECT_METRICS[metric]}, %")
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:  # no trained seed reported yet: no legend
             ax.legend(fontsize=7)

@@ -7,8 +7,8 @@ A run folder holds
   step metrics of a log window, with `s_per_step` measured without compilation, evaluation and
   checkpointing) and `eval` (whole-split summaries, keyed by split);
 * the orbax checkpoints (`egp_jax.training.checkpoint`: `checkpoints/`, the latest
-  `max_checkpoints`; `checkpoints_best/`, the best by validation SPL), `learning_curves.png`,
-  and `eval/` with submission and metrics files.
+  `max_checkpoints`; `checkpoints_best/`, the best by the validation `select_metric`, SPL
+  unless set), `learning_curves.png`, and `eval/` with submission and metrics files.
 
 `load_run` restores a run for evaluation and pictures. Nothing here is jittable.
 """

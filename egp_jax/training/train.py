@@ -3,9 +3,10 @@
 `train` restores or initialises the train state (`egp_jax.training.state`), runs the jitted
 step, and at its intervals logs the step metrics, evaluates the validation splits (greedy, whole
 splits unless `data.max_eval_episodes`) and saves checkpoints, the latest and the best by the
-score split's `select_metric` (SPL unless the config says otherwise). A run folder (default `runs/<config name>`; files in
-`egp_jax.training.runs`) never loses what it has: a run is resumed from its newest intact
-checkpoint and replays exactly the steps an uninterrupted run takes.
+score split's `select_metric` (SPL unless the config says otherwise). A run folder (default
+`runs/<config name>`; files in `egp_jax.training.runs`) never loses what it has: a run is
+resumed from its newest intact checkpoint and replays exactly the steps an uninterrupted run
+takes.
 """
 from __future__ import annotations
 
@@ -41,7 +42,8 @@ from egp_jax.training.state import (
 )
 
 BEST_SPLIT = "val_unseen"  # the best checkpoint is chosen on this split when it is evaluated
-SELECT_METRICS = ("spl", "ndtw", "sdtw", "cls", "success_rate")  # valid `Config.select_metric`s
+# The valid `Config.select_metric`s (summary keys) and their printed names.
+SELECT_METRICS = {"spl": "SPL", "ndtw": "nDTW", "sdtw": "SDTW", "cls": "CLS", "success_rate": "SR"}
 # Fields that may change when a run is resumed: the schedule, the hardware and how the rollout
 # is computed (each choice gives the same outputs and gradients, tested), not the model, the
 # data or the optimisation, which would make the resumed run a different run.
@@ -341,8 +343,8 @@ def _finish(cfg: Config, dataset: Dataset, run_dir: pathlib.Path, mesh: jax.shar
     final = {split: r.summary for split, r in last_results.items()}
     table = {**final, **{f"random:{k}": v for k, v in reference.items()}}
     best = hooks.best
-    print(f"\n{cfg.name}: step {int(train_state.step)}, best {best['split']} SPL {best['score']:.3f} "
-          f"at step {best['step']}")
+    print(f"\n{cfg.name}: step {int(train_state.step)}, best {best['split']} {SELECT_METRICS[cfg.select_metric]} "
+          f"{best['score']:.3f} at step {best['step']}")
     print(evaluate.format_table(table))
     train_events = [e for e in read_events(hooks.events_path) if e.get("event") == "train"]
     return {
