@@ -731,10 +731,10 @@ def summarize(table: Table, records: Records) -> dict:
     if trained and all(rows_out[r.name]["complete"] for r in trained):
         budget_s = min(rows_out[r.name]["best_step"][0] * rows_out[r.name]["step_seconds"] for r in trained)
         equal = {"budget_seconds": budget_s, "rows": {}}
+        metric = select_metric(table)
         for r in trained:
             max_step = budget_s / rows_out[r.name]["step_seconds"]
-            picks = [best_evaluation(rec["curve"], max_step, table.score_split, select_metric(table))
-                     for rec in records.current(r)]
+            picks = [best_evaluation(rec["curve"], max_step, table.score_split, metric) for rec in records.current(r)]
             equal["rows"][r.name] = {
                 "max_step": max_step, "steps": [p["step"] for p in picks],
                 "metrics": _metric_stats(picks, table.splits, lambda p, split: p["eval"][split]),
