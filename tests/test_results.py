@@ -6,6 +6,7 @@ import tempfile
 
 import pytest
 
+from egp_jax import config as config_lib
 from egp_jax import xla_setup
 from egp_jax.training import parallel, runs, train
 from egp_jax.training import state as state_lib
@@ -61,9 +62,9 @@ def test_training_seconds_add_the_windows_of_a_log():
 
 
 def test_a_difference_needs_twice_the_larger_spread():
-    assert results._difference((0.60, 0.01), (0.50, 0.02), 100, 3).endswith(": difference")
-    assert "no measurable" in results._difference((0.60, 0.06), (0.50, 0.02), 100, 3)
-    assert "one seed" in results._difference((0.60, 0.0), (0.50, 0.0), 100, 1)
+    assert results.difference((0.60, 0.01), (0.50, 0.02), 100, 3).endswith(": difference")
+    assert "no measurable" in results.difference((0.60, 0.06), (0.50, 0.02), 100, 3)
+    assert "one seed" in results.difference((0.60, 0.0), (0.50, 0.0), 100, 1)
 
 
 def test_unknown_tables_and_rows_are_refused_with_the_valid_names(capsys):
@@ -80,9 +81,9 @@ def test_fingerprint_ignores_the_schedule_but_not_the_model():
     table = results.get_table("main")
     row = table.row("synth")
     a = results.row_config(table, row, 0)
-    assert results.fingerprint(a) == results.fingerprint(results.config_lib.override(a, ["num_iterations=5"]))
+    assert results.fingerprint(a) == results.fingerprint(config_lib.override(a, ["num_iterations=5"]))
     assert results.fingerprint(a) != results.fingerprint(results.row_config(table, row, 1))
-    assert results.fingerprint(a) != results.fingerprint(results.config_lib.override(a, ["optim.learning_rate=0.5"]))
+    assert results.fingerprint(a) != results.fingerprint(config_lib.override(a, ["optim.learning_rate=0.5"]))
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,177 @@
+"""What makes a seed's run that run (configs and fingerprints) and the records of finished seeds."""
+from __future__ import annotations
+
+import datetime
+import fcntl
+import hashlib
+import json
+import math
+import os
+import pathlib
+import platform
+from typing import Any
+
+from egp_jax import config as config_lib
+from egp_jax import presets as configs
+from egp_jax.config import Config
+from experiments.results.tables import Row, Table
+
+RECORD_VERSION = 1
+
+
+def row_config(table: Table, row: Row, seed: int, data_dir: str | None = None) -> Config:
+    """The config a trained row's seed runs: its preset, the table's and the row's overrides,
+    the seed and the data folder."""
+    cfg = configs.get(row.config)
+    sets = [*table.overrides, *row.overrides, f"seed={seed}"]
+    data = data_dir or table.data_dir
+    if data is not None:
+        sets.append(f"data.data_dir={data}")
+    return config_lib.override(cfg, sets)
+
+
+# Config fields a record's fingerprint leaves out: the schedule, the hardware, how the rollout
+# is computed (same outputs), where the data sits and what the data implies. Fixed here rather
+# than derived from `train.RESUMABLE_CHANGES`, so that recorded rows stay valid when that list
+# grows; tests/test_results.py pins the fingerprints of the main table's rows.
+FINGERPRINT_SKIP = (
+    "num_iterations", "eval_every", "log_every", "checkpoint_every", "max_checkpoints", "devices",
+    "eval_batch_size", "data.max_eval_episodes", "data.eval_splits", "data.data_dir", "agent.vocab_size",
+    "rollout.early_exit", "rollout.remat_decisions", "rollout.capacity_chunks",
+)
+# Config fields added after rows were recorded, with the value every earlier run had: at that
+# value a field is left out of the fingerprint, so that adding a field keeps the records valid.
+FINGERPRINT_LATER_FIELDS = {"rollout.max_jump_hops": None, "rollout.ranker_loss": None, "select_metric": "spl"}
+
+
+def fingerprint(cfg: Config) -> str:
+    """A short hash of what makes a run this run: every config field but `FINGERPRINT_SKIP` (and
+    `FINGERPRINT_LATER_FIELDS` at their old values)."""
+    flat = config_lib.flatten(cfg)
+    kept = {k: v for k, v in flat.items() if not any(k == f or k.startswith(f + ".") for f in FINGERPRINT_SKIP)
+            and not (k in FINGERPRINT_LATER_FIELDS and v == FINGERPRINT_LATER_FIELDS[k])}
+    return hashlib.sha256(json.dumps(kept, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def row_fingerprint(table: Table, row: Row, seed: int, data_dir: str | None) -> str:
+    return fingerprint(row_config(table, row, seed, data_dir)) if row.trained else f"reference-{row.reference}"
+
+
+def select_metric(table: Table) -> str:
+    """The metric that picks its trained rows' best checkpoints (their configs' `select_metric`,
+    one for the whole table, so that its rows are compared alike)."""
+    found = {row_config(table, r, 0).select_metric for r in table.rows if r.trained and r.table is None}
+    if len(found) > 1:
+        raise ValueError(f"table {table.name!r}: its rows select checkpoints by different metrics {sorted(found)}")
+    return found.pop() if found else "spl"
+
+
+def machine() -> dict[str, Any]:
+    cpu = "unknown"
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()}
+
+
+def timestamp() -> str:
+    return datetime.datetime.now().astimezone().isoformat(timespec="seconds")
+
+
+def _finite(tree: Any) -> Any:
+    """`tree` with every NaN replaced by None (JSON has no NaN)."""
+    if isinstance(tree, dict):
+        return {k: _finite(v) for k, v in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return [_finite(v) for v in tree]
+    if isinstance(tree, float) and math.isnan(tree):
+        return None
+    return tree
+
+
+def _stamp(record: dict) -> str:
+    """When a seed record last changed: a diagnostic added later sets `updated`."""
+    return record.get("updated", record.get("finished", ""))
+
+
+class Records:
+    """A table's records: `{"table", "version", "seeds": {"<row>/seed<s>": record}, "step_seconds", ...}`,
+    kept identical in every file of `paths` (each written atomically).
+
+    Several runner processes may work on one table (`--only` one row each): every write takes
+    a lock, re-reads the first file and merges, so that no process drops another's records.
+    """
+
+    def __init__(self, table: Table, paths: list[pathlib.Path]):
+        self.table, self.paths = table, paths
+        self.data: dict[str, Any] = {"table": table.name, "version": RECORD_VERSION, "seeds": {}}
+        self._merge(self._read())
+
+    def _read(self) -> dict | None:
+        for path in self.paths:  # the first file that exists wins; the committed record comes first
+            if path.is_file():
+                loaded = json.loads(path.read_text())
+                if loaded.get("table") != self.table.name:
+                    raise ValueError(f"{path}: holds table {loaded.get('table')!r}, not {self.table.name!r}")
+                return loaded
+        return None
+
+    def _merge(self, loaded: dict | None) -> None:
+        """Takes every seed record of `loaded` that is not here or finished later than ours."""
+        if loaded is None:
+            return
+        for key, rec in loaded.get("seeds", {}).items():
+            mine = self.data["seeds"].get(key)
+            if mine is None or _stamp(rec) > _stamp(mine):
+                self.data["seeds"][key] = rec
+        for key, rec in loaded.get("superseded", {}).items():
+            self.data.setdefault("superseded", {}).setdefault(key, rec)
+        for key, value in loaded.items():
+            if key not in ("seeds", "summary", "superseded") and key not in self.data:
+                self.data[key] = value
+
+    def get(self, row: Row, seed: int, fp: str | None) -> dict | None:
+        rec = self.data["seeds"].get(f"{row.name}/seed{seed}")
+        if rec is None or (fp is not None and rec.get("fingerprint") != fp):
+            return None
+        return rec
+
+    def current(self, row: Row) -> list[dict]:
+        """The row's seed records made by its current config, in seed order. A record whose
+        fingerprint differs was made before the row's config changed: it is superseded, never
+        reported or counted, and the runner trains that seed again; the new record moves it to
+        `superseded` ("<row>/seed<s>@<finished>"), so that the file keeps it."""
+        recs = (self.get(row, seed, row_fingerprint(self.table, row, seed, None)) for seed in range(row.seeds))
+        return [rec for rec in recs if rec is not None]
+
+    def superseded(self) -> list[str]:
+        """Keys of the seed records that `current` leaves out, and of those moved aside."""
+        kept = {f"{r['row']}/seed{r['seed']}" for row in self.table.rows for r in self.current(row)}
+        aside = self.data.get("superseded", {})
+        stale = [k for k, rec in self.data["seeds"].items() if k not in kept and f"{k}@{_stamp(rec)}" not in aside]
+        return sorted(stale + list(aside))
+
+    def put(self, row: Row, seed: int, record: dict) -> None:
+        key = f"{row.name}/seed{seed}"
+        old = self.data["seeds"].get(key)
+        if old is not None and old.get("fingerprint") != record.get("fingerprint"):
+            self.data.setdefault("superseded", {})[f"{key}@{_stamp(old)}"] = old
+        self.data["seeds"][key] = record
+        self.save()
+
+    def save(self) -> None:
+        self.paths[-1].parent.mkdir(parents=True, exist_ok=True)
+        with open(self.paths[-1].with_suffix(".lock"), "w") as lock:  # beside the run folders, not committed
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            self._merge(self._read())
+            text = json.dumps(_finite(self.data), indent=1, sort_keys=True, allow_nan=False) + "\n"
+            for path in self.paths:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_suffix(".json.tmp")
+                tmp.write_text(text)
+                tmp.replace(path)
+

@@ -1,0 +1,262 @@
+"""One seed of one row: train to convergence, evaluate the best checkpoint, and the
+diagnostics that reuse its run folder (jumps off, step times side by side)."""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from egp_jax import config as config_lib
+from egp_jax import presets as configs
+from egp_jax.agent.networks import PolicyKind
+from egp_jax.config import Config
+from egp_jax.evaluation import evaluate
+from egp_jax.training import parallel, runs, train
+from egp_jax.training import state as state_lib
+from experiments.results.records import Records, machine, row_config, row_fingerprint, timestamp
+from experiments.results.tables import METRICS, SCORE_SPLIT, Budget, Row, Table
+
+CONVERGED_FRACTION = 0.75  # the best evaluation must lie in this first fraction of the run
+
+
+def eval_curve(events: list[dict]) -> list[dict]:
+    """Every evaluation of a run: step, cumulative training seconds and each split's summary."""
+    seconds = runs.training_seconds(events)
+    logged = sorted(seconds)
+    out = []
+    for e in events:
+        if e.get("event") != "eval":
+            continue
+        before = [s for s in logged if s <= e["step"]]
+        out.append({"step": e["step"], "train_s": seconds[before[-1]] if before else 0.0,
+                    "eval": {split: _metrics_of(summary) for split, summary in e["eval"].items()}})
+    return out
+
+
+def _metrics_of(summary: dict) -> dict[str, float]:
+    return {key: float(summary[key]) for _, key, _ in METRICS if key in summary}
+
+
+def best_evaluation(curve: list[dict], max_step: float = math.inf, split: str = SCORE_SPLIT,
+                    metric: str = "spl") -> dict | None:
+    """The evaluation with the highest `split` `metric` (a run's `select_metric`) among those at
+    `step <= max_step` (ties: the earliest)."""
+    best = None
+    for point in curve:
+        if point["step"] <= max_step and split in point["eval"]:
+            if best is None or point["eval"][split][metric] > best["eval"][split][metric]:
+                best = point
+    return best
+
+
+def converged(curve: list[dict], split: str = SCORE_SPLIT, metric: str = "spl") -> bool:
+    """Whether the `split` `metric` stopped improving over the last quarter of the run: its best
+    evaluation lies within the first `CONVERGED_FRACTION` of the steps trained."""
+    best = best_evaluation(curve, split=split, metric=metric)
+    return best is not None and best["step"] <= CONVERGED_FRACTION * curve[-1]["step"]
+
+
+def next_budget(budget: Budget, trained: int, eval_every: int) -> int | None:
+    """The grown iteration budget (a multiple of `eval_every`), or None at the cap."""
+    if trained >= budget.max_iterations:
+        return None
+    grown = math.ceil(trained * budget.growth / eval_every) * eval_every
+    return min(max(grown, trained + eval_every), budget.max_iterations)
+
+
+def train_to_convergence(cfg: Config, run_dir: pathlib.Path, budget: Budget, progress: bool = True,
+                         split: str = SCORE_SPLIT) -> dict:
+    """Trains (or resumes) `cfg` in `run_dir`, growing the budget until `converged` on `split`."""
+    iterations = budget.iterations
+    if (run_dir / runs.CONFIG_FILE).is_file():  # an earlier, interrupted call may have grown the budget
+        iterations = max(iterations, runs.read_run_config(run_dir).num_iterations)
+    start = time.time()
+    while True:
+        cfg = dataclasses.replace(cfg, num_iterations=iterations)
+        # A finished run (its latest checkpoint at `iterations`) returns at once: train() then
+        # only re-evaluates, so skip it when the log already ends there.
+        events = runs.read_events(run_dir)
+        last_eval = max([e["step"] for e in events if e.get("event") == "eval"], default=0)
+        if last_eval < iterations or not (run_dir / "eval").is_dir():
+            train.train(cfg, run_dir=run_dir, resume=True, progress=progress)
+        curve = eval_curve(runs.read_events(run_dir))
+        if converged(curve, split, cfg.select_metric):
+            return {"converged": True, "iterations": iterations, "seconds": time.time() - start}
+        grown = next_budget(budget, iterations, cfg.eval_every)
+        if grown is None:
+            print(f"{run_dir}: not converged at the cap of {iterations} iterations", file=sys.stderr)
+            return {"converged": False, "iterations": iterations, "seconds": time.time() - start}
+        print(f"{run_dir}: best {split} {cfg.select_metric} in the last quarter; extending to {grown} iterations",
+              file=sys.stderr)
+        iterations = grown
+
+
+def evaluate_best(run_dir: pathlib.Path, splits: tuple[str, ...], progress: bool = True,
+                  rollout_overrides: dict | None = None, tag: str = "") -> dict:
+    """Restores the run's best checkpoint and evaluates whole splits: summaries, decision
+    statistics and success of episodes with and without a graph jump. `rollout_overrides`
+    changes the rollout at test time (a diagnostic: e.g. `{"max_jump_hops": 1}`); `tag` names
+    its result files."""
+    run = runs.load_run(run_dir, list(splits), checkpoint="best")
+    cfg = run.config
+    rollout_cfg = dataclasses.replace(cfg.rollout, **(rollout_overrides or {}))
+    fn = evaluate.model_rollout_fn(run.agent, rollout_cfg, run.train_state.params,
+                                   evaluate.stream_slots(cfg.eval_batch_size, run.mesh))
+    key = runs.eval_key(cfg)
+    out = {}
+    for split in splits:
+        result = evaluate.evaluate_split(fn, run.dataset, split, batch_size=cfg.eval_batch_size, key=key,
+                                         max_episodes=cfg.data.max_eval_episodes, progress=progress, mesh=run.mesh)
+        evaluate.write_result(result, run_dir / "eval", f"best_step{run.step}{tag}")
+        out[split] = {"metrics": _metrics_of(result.summary), "decisions": decision_summary(result),
+                      "num_episodes": int(result.summary["num_episodes"])}
+    return {"step": run.step, "splits": out}
+
+
+def decision_summary(result: evaluate.SplitResult) -> dict[str, float]:
+    """How the agent moved over a split (see `evaluate.decision_statistics`)."""
+    per = result.per_episode
+    moves, jumps, backtracks = (np.asarray(per[k], np.float64) for k in ("moves", "jumps", "backtracks"))
+    jumped = np.asarray(per["jumped"], bool)
+    success = np.asarray(per["success"], np.float64)
+    total_moves = max(moves.sum(), 1.0)
+    return {
+        "decisions_per_episode": float(np.mean(per["decisions"])),
+        "jump_share_of_moves": float(jumps.sum() / total_moves),
+        "backtrack_share_of_moves": float(backtracks.sum() / total_moves),
+        "episodes_with_jump": float(jumped.mean()),
+        "sr_with_jump": float(success[jumped].mean()) if jumped.any() else None,
+        "sr_without_jump": float(success[~jumped].mean()) if (~jumped).any() else None,
+        "graph_overflows": int(np.sum(per["graph_overflow"])),
+    } | ({} if "ranker_targets" not in per else {
+        # Decisions whose reference neighbour (the local baseline's target) top-K left out.
+        "ranker_dropped_share": float(np.sum(per["ranker_dropped"]) / max(np.sum(per["ranker_targets"]), 1)),
+    })
+
+
+def run_trained_seed(table: Table, row: Row, seed: int, out_dir: pathlib.Path, data_dir: str | None,
+                     progress: bool = True) -> dict:
+    cfg = row_config(table, row, seed, data_dir)
+    run_dir = out_dir / row.name / f"seed{seed}"
+    wall = time.time()
+    status = train_to_convergence(cfg, run_dir, row.budget, progress=progress, split=table.score_split)
+    events = runs.read_events(run_dir)
+    curve = eval_curve(events)
+    best = evaluate_best(run_dir, table.splits, progress=progress)
+    compile_s = [e["compile_s"] for e in events if e.get("event") == "compile"]
+    return {
+        "row": row.name, "seed": seed, "config": row.config, "overrides": list(row.overrides + table.overrides),
+        "fingerprint": row_fingerprint(table, row, seed, data_dir), "converged": status["converged"], "iterations": status["iterations"],
+        "best_step": best["step"], "train_seconds": curve[-1]["train_s"] if curve else None,
+        "compile_seconds": compile_s, "wall_seconds_this_call": time.time() - wall,
+        "eval": best["splits"], "curve": curve, "finished": timestamp(), "machine": machine(),
+    }
+
+
+JUMPS_OFF = {"max_jump_hops": 1}  # the diagnostic: the trained EGP agent, its jumps disabled at test time
+
+
+def diagnose_jumps_off(table: Table, records: Records, out_dir: pathlib.Path, data_dir: str | None,
+                       progress: bool = True) -> int:
+    """Evaluates every recorded EGP seed's best checkpoint again with its global actions cut
+    to the current node's neighbours (`rollout.max_jump_hops=1`: frontier nodes one hop away and
+    STOP), and adds the result to the seed's record as `jumps_off`. What the planner's jumps are
+    worth to the trained agent; it needs the seed's run folder. Returns the seeds evaluated."""
+    done = 0
+    for row in table.rows:
+        if not row.trained or row.table is not None or configs.get(row.config).agent.policy is PolicyKind.LOCAL:
+            continue
+        for seed in range(row.seeds):
+            rec = records.get(row, seed, row_fingerprint(table, row, seed, data_dir))
+            if rec is None or "jumps_off" in rec:
+                continue
+            run_dir = out_dir / table.name / row.name / f"seed{seed}"
+            if not (run_dir / "checkpoints_best").is_dir():
+                print(f"[{table.name}] {row.name} seed {seed}: no run folder at {run_dir}, jumps-off diagnostic "
+                      "skipped", file=sys.stderr)
+                continue
+            print(f"[{table.name}] {row.name} seed {seed}: evaluating with jumps disabled", file=sys.stderr)
+            best = evaluate_best(run_dir, table.splits, progress, rollout_overrides=JUMPS_OFF, tag="_jumps_off")
+            if best["step"] != rec["best_step"]:
+                raise RuntimeError(f"{run_dir}: best checkpoint is step {best['step']}, the record's {rec['best_step']}")
+            records.put(row, seed, dict(rec, jumps_off=best["splits"], updated=timestamp()))
+            done += 1
+    return done
+
+
+def run_reference_seed(table: Table, row: Row, seed: int, data_dir: str | None) -> dict:
+    import jax
+
+    data = data_dir or table.data_dir
+    cfg = configs.get(next(r.config for r in table.rows if r.trained))
+    if data is not None:
+        cfg = config_lib.override(cfg, [f"data.data_dir={data}"])
+    cfg = config_lib.override(cfg, [*table.overrides, f"seed={seed}"])
+    dataset = train.prepare_dataset(cfg, progress=False)
+    out = {}
+    for split in table.splits:
+        max_hops = evaluate.reference_scan_hops(dataset.splits[split])
+        result = evaluate.evaluate_split(
+            evaluate.reference_rollout_fn(row.reference, max_hops), dataset, split, batch_size=cfg.eval_batch_size,
+            key=jax.random.fold_in(jax.random.key(seed), 1), max_episodes=cfg.data.max_eval_episodes, progress=False)
+        out[split] = {"metrics": _metrics_of(result.summary), "num_episodes": int(result.summary["num_episodes"])}
+    return {"row": row.name, "seed": seed, "reference": row.reference, "fingerprint": f"reference-{row.reference}",
+            "eval": out, "finished": timestamp(), "machine": machine()}
+
+
+
+# ---------------------------------------------------------------------------------------------
+# Step times, side by side
+
+
+def measure_step_times(rows: list[tuple[Table, Row, pathlib.Path]], data_dir: str | None,
+                       steps: int = 8, rounds: int = 3) -> dict:
+    """Median seconds per train step of each trained row (its table, the row, its seed-0 run
+    folder), measured in one process, the rows alternating (`rounds` x `steps` steps each, after
+    a compile and a warm-up step), with the parameters of the row's seed-0 run where it has a
+    checkpoint (a trained agent's routes, which set the route-update rounds, differ from an
+    untrained one's)."""
+    import jax
+
+    setups = {}
+    for table, row, run_dir in rows:
+        cfg = row_config(table, row, 0, data_dir)
+        try:
+            # Training's splits, so that the world, and with it the step's program, is training's.
+            loaded = runs.load_run(run_dir, train.training_splits(cfg), checkpoint="latest")
+            cfg, dataset, state, mesh = loaded.config, loaded.dataset, loaded.train_state, loaded.mesh
+        except (FileNotFoundError, ValueError):
+            dataset = train.prepare_dataset(cfg, progress=False)
+            cfg = state_lib.effective_config(cfg, dataset)
+            mesh = parallel.make_mesh(cfg.devices)
+            state = state_lib.fresh_train_state(cfg, dataset, mesh)
+        # The same jitted step as training (cached on agent, configs and mesh): no new compile
+        # when the row was trained in this process.
+        step_fn = state_lib.make_train_step(state_lib.make_agent(cfg), cfg.rollout, cfg.optim, mesh)
+        split = dataset.splits[cfg.data.train_split]
+        batches = [parallel.shard_batch(split.batch(state_lib.batch_indices(cfg.seed, 10_000 + i, len(split), cfg.batch_size)), mesh)
+                   for i in range(steps)]
+        sim_params = parallel.replicate(dataset.sim_params, mesh)
+        state, metrics = step_fn(state, sim_params, batches[0])
+        jax.block_until_ready(metrics)
+        setups[row.name] = (step_fn, state, sim_params, batches)
+    times: dict[str, list[float]] = {name: [] for name in setups}
+    for _ in range(rounds):
+        for name, (step_fn, state, sim_params, batches) in setups.items():
+            for batch in batches:
+                t = time.perf_counter()
+                state, metrics = step_fn(state, sim_params, batch)
+                jax.block_until_ready(metrics)
+                times[name].append(time.perf_counter() - t)
+            setups[name] = (step_fn, state, sim_params, batches)
+    return {
+        "rows": {name: {"median_s": float(np.median(t)), "min_s": float(np.min(t)), "max_s": float(np.max(t))}
+                 for name, t in times.items()},
+        "steps_per_round": steps, "rounds": rounds, "measured": timestamp(), "machine": machine(),
+        "load_average": list(os.getloadavg()),
+    }
