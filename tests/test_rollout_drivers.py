@@ -13,9 +13,13 @@ from egp_jax.agent.rollout import Mode
 from tests.rollout_cases import BATCH, CONFIG, make_case
 
 
-# The local agent moves one hop at a time (no route to update along), so it runs once.
+# The local agent moves one hop at a time (no route to update along), so it runs once. The
+# one-update case is `make test-all`'s only (slow): in `make test`, tests/test_bench.py's
+# `shortest_topk3_overflow` case checks the early-exit rollout with one route update against
+# the host loop, an independent reference, and this pair of compiles costs ~25 s.
 @pytest.mark.parametrize(("policy", "max_route_updates"),
-                         [(PolicyKind.EGP, None), (PolicyKind.EGP, 1), (PolicyKind.LOCAL, None)],
+                         [(PolicyKind.EGP, None), pytest.param(PolicyKind.EGP, 1, marks=pytest.mark.slow),
+                          (PolicyKind.LOCAL, None)],
                          ids=["egp-all_updates", "egp-one_update", "local"])
 def test_early_exit_gives_the_same_rollout_as_scanning_every_slot(policy, max_route_updates):
     config = dataclasses.replace(CONFIG, max_route_updates=max_route_updates)
