@@ -5,6 +5,7 @@ Commands:
   score         score a submission file                r4r          build R4R from R2R
   agent         roll out a reference agent             train        train a model
   eval          evaluate a checkpoint                  viz          draw evolving graphs
+  teacher       score a preset's supervision itself (the imitation ceiling)
 """
 from __future__ import annotations
 
@@ -90,6 +91,28 @@ def _cmd_eval(args):
     )
 
 
+def _cmd_teacher(args):
+    from egp_jax import config as config_lib
+    from egp_jax import presets as configs
+    from egp_jax.env.dataset import load_dataset
+    from egp_jax.evaluation import evaluate
+    from egp_jax.training import state as state_lib
+
+    xla_setup.enable_default_compilation_cache()
+
+    cfg = configs.get(args.config)
+    sets = list(args.set or []) + ([f"data.data_dir={args.data}"] if args.data else [])
+    cfg = config_lib.override(cfg, sets)
+    splits = args.split or list(cfg.data.eval_splits)
+    dataset = load_dataset(cfg.data, splits, progress=not args.quiet)
+    cfg = state_lib.effective_config(cfg, dataset)
+    summaries = evaluate.evaluate_teacher(cfg, dataset, splits, max_episodes=args.max_episodes, out_dir=args.out,
+                                          progress=not args.quiet)
+    print(f"teacher of {cfg.name} (policy {cfg.agent.policy.value}, supervision {cfg.rollout.supervision.value})")
+    print(evaluate.format_table(summaries))
+    print(json.dumps({split: s["decisions"] for split, s in summaries.items()}, indent=2, sort_keys=True))
+
+
 def _cmd_viz(args):
     from egp_jax import viz
 
@@ -165,6 +188,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None)
     p.add_argument("--devices", type=int, default=None)
     p.set_defaults(fn=_cmd_eval)
+
+    p = sub.add_parser("teacher", help="roll out a preset's supervision targets as actions and score them")
+    p.add_argument("--config", default="synth")
+    p.add_argument("--data", default=None, help="override data.data_dir")
+    p.add_argument("--split", action="append", default=None, help="repeatable; default the preset's evaluation splits")
+    p.add_argument("--max-episodes", type=int, default=None, help="each split's first N episodes only (file order)")
+    p.add_argument("--out", default=None, help="write the submissions and metrics here")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override any config field")
+    p.set_defaults(fn=_cmd_teacher)
 
     p = sub.add_parser("viz", help="draw how the graph evolved in a few episodes")
     p.add_argument("--run", required=True)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from egp_jax import cli, xla_setup
+from egp_jax.agent import rollout as rollout_lib
 from egp_jax import config as config_lib
 from egp_jax import presets as configs
 from egp_jax.env import synth
@@ -190,3 +191,25 @@ def test_streamed_model_evaluation_equals_the_batched_one(run_dir):
     assert batched.per_episode["decisions"].min() < batched.per_episode["decisions"].max()
     for name, value in batched.summary.items():
         assert streamed.summary[name] == pytest.approx(value, abs=1e-6), name
+
+
+def test_the_teacher_of_shortest_path_supervision_walks_the_shortest_path(dataset, data_dir, tmp_path, capsys):
+    """`egp teacher` takes the supervision's target as the action: under shortest-path
+    supervision that is the shortest path (every episode within the decision budget succeeds
+    with SPL 1, and never jumps), which a policy-driven rollout of an untrained agent is not."""
+    decisions = dataset.splits["val_unseen"].max_path_len  # the path's hops and the final STOP
+    code = cli.main(["teacher", "--config", "tiny", "--data", str(data_dir), "--split", "val_unseen", "--quiet",
+                     "--out", str(tmp_path), "--set", "rollout.supervision=shortest",
+                     "--set", f"rollout.max_decisions={decisions}"])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "teacher of tiny (policy egp, supervision shortest)" in out and "val_unseen" in out
+    summary = json.loads((tmp_path / "teacher_tiny_val_unseen_metrics.json").read_text())
+    assert summary["num_episodes"] == len(dataset.splits["val_unseen"])
+    assert summary["success_rate"] == 1.0 and summary["spl"] == pytest.approx(1.0, abs=1e-6)
+    assert summary["decisions"]["jump_share_of_moves"] == 0.0 and summary["num_graph_overflow"] == 0
+    offline = _score_file(data_dir, "val_unseen", scoring.read_submission(
+        tmp_path / "teacher_tiny_val_unseen_submission.json"))
+    assert offline["spl"] == pytest.approx(1.0, abs=1e-4)
+    with pytest.raises(ValueError, match="greedy only"):
+        evaluate.model_rollout_fn(None, None, None, num_slots=2, mode=rollout_lib.Mode.TEACHER)

@@ -12,8 +12,8 @@ function of one unbatched episode that a test or a benchmark can call by itself:
    viewpoint's candidates, and STOP);
 4. `known_routes` and `supervision_target`: the route over the known graph to every slot the
    policy may choose (`routed_slots`), and the imitation target (`egp_jax.agent.supervision`);
-5. `choose_action` and `walk`: sample (training, student forcing) or take the argmax
-   (evaluation); STOP ends the episode, a graph jump walks the shortest known route to the
+5. `choose_action` and `walk`: sample (training, student forcing), take the argmax
+   (evaluation) or the target (the teacher, a diagnostic); STOP ends the episode, a graph jump walks the shortest known route to the
    chosen node, every hop a simulator step and a trajectory entry. The decoder updates of the
    jump's intermediate hops are returned as pending (`Hop`) and applied by `update_along_route`
    (`decision_step`) or, in training, by the driver at batch level.
@@ -52,6 +52,9 @@ Params = Any
 class Mode(enum.Enum):
     SAMPLE = "sample"  # student forcing: sample from the policy
     ARGMAX = "argmax"  # evaluation: the most likely action
+    # The supervision's own choice (the imitation target) instead of the policy's: the agent a
+    # perfect imitator would be, so its scores are the ceiling of what the supervision teaches.
+    TEACHER = "teacher"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -357,8 +360,9 @@ def walk_route(
 
 
 def exits_early(ctx: Context) -> bool:
-    """Whether the decision's loops stop once nothing is left to do (greedy rollouts only)."""
-    return ctx.config.early_exit and ctx.mode is Mode.ARGMAX
+    """Whether the decision's loops stop once nothing is left to do (rollouts that are not
+    differentiated: greedy and teacher)."""
+    return ctx.config.early_exit and ctx.mode is not Mode.SAMPLE
 
 
 class Perception(NamedTuple):
@@ -501,8 +505,9 @@ def ranker_record(ctx: Context, carry: EpisodeCarry, seen: Perception, graph: Pl
     return RankerRecord(logits=logits, action_mask=mask, target=target.astype(jnp.int32), in_graph=found | (target == d))
 
 
-def choose_action(ctx: Context, logits: jax.Array, key: jax.Array) -> jax.Array:
-    """Phase 5, the choice: [] int32, sampled (`Mode.SAMPLE`) or the argmax.
+def choose_action(ctx: Context, logits: jax.Array, target: jax.Array, key: jax.Array) -> jax.Array:
+    """Phase 5, the choice: [] int32, sampled (`Mode.SAMPLE`), the argmax, or the supervision
+    target (`Mode.TEACHER`).
 
     Sampling is `jax.random.categorical` (argmax of logits + Gumbel noise) with the noise drawn
     for the full capacity, so a graph held in fewer slots (`capacity_chunks`) samples the same.
@@ -510,6 +515,8 @@ def choose_action(ctx: Context, logits: jax.Array, key: jax.Array) -> jax.Array:
     if ctx.mode is Mode.SAMPLE:
         noise = jax.random.gumbel(key, (ctx.config.capacity(ctx.sim_params.max_degree)[0],))[: logits.shape[0]]
         return jnp.argmax(jax.lax.stop_gradient(logits) + noise).astype(jnp.int32)
+    if ctx.mode is Mode.TEACHER:
+        return target.astype(jnp.int32)
     return jnp.argmax(logits).astype(jnp.int32)
 
 
@@ -531,7 +538,7 @@ def decide(ctx: Context, carry: EpisodeCarry, step: jax.Array) -> tuple[EpisodeC
         logits = jnp.where(action_mask, logits, LARGE_NEGATIVE)
     target = supervision_target(ctx, carry, graph, action_mask, routes)
     key, sample_key = jax.random.split(carry.key)
-    action = choose_action(ctx, logits, sample_key)
+    action = choose_action(ctx, logits, target, sample_key)
     current = graph.current
     stop = action == current
 

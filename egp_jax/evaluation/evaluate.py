@@ -15,6 +15,7 @@ import dataclasses
 import functools
 import json
 import pathlib
+import warnings
 from typing import Any, Callable, Sequence
 
 import jax
@@ -23,8 +24,9 @@ import numpy as np
 import tqdm
 
 from egp_jax.agent import rollout
-from egp_jax.agent.networks import Agent
+from egp_jax.agent.networks import Agent, PolicyKind
 from egp_jax.agent.rollout import Mode, RolloutConfig
+from egp_jax.config import Config
 from egp_jax.env import trajectory as trajectory_lib
 from egp_jax.env.dataset import DataConfig, Dataset, load_dataset
 from egp_jax.env.episodes import EpisodeBatch, EpisodeSet
@@ -33,6 +35,7 @@ from egp_jax.env.world import SimParams
 from egp_jax.evaluation import metrics as metrics_lib
 from egp_jax.evaluation import reference_agents
 from egp_jax.training import parallel, runs
+from egp_jax.training import state as state_lib
 
 # (sim_params, batch, key) -> (trajectory [B, H], per-episode statistics {name: [B]})
 RolloutFn = Callable[[SimParams, EpisodeBatch, jax.Array], tuple[Trajectory, dict[str, jax.Array]]]
@@ -267,12 +270,12 @@ def decision_statistics(out: rollout.RolloutOutput) -> dict[str, jax.Array]:
 
 
 @functools.lru_cache(maxsize=None)
-def _model_rollout(agent: Agent, rollout_config: RolloutConfig, num_slots: int | None):
-    """One function object per (agent, rollout config, slots), so that jit caches hit across calls."""
+def _model_rollout(agent: Agent, rollout_config: RolloutConfig, num_slots: int | None, mode: Mode = Mode.ARGMAX):
+    """One function object per (agent, rollout config, slots, mode), so that jit caches hit across calls."""
 
     def fn(params: Any, sim_params: SimParams, batch: EpisodeBatch, key: jax.Array):
         if num_slots is None:
-            out = rollout.rollout(agent, params, rollout_config, sim_params, batch, key, Mode.ARGMAX)
+            out = rollout.rollout(agent, params, rollout_config, sim_params, batch, key, mode)
         else:
             out = rollout.rollout_stream(agent, params, rollout_config, sim_params, batch, key, num_slots)
         stats = {
@@ -288,16 +291,87 @@ def _model_rollout(agent: Agent, rollout_config: RolloutConfig, num_slots: int |
     return fn
 
 
-def model_rollout_fn(agent: Agent, rollout_config: RolloutConfig, params: Any, num_slots: int | None = None) -> RolloutFn:
-    """A trained agent's greedy (`Mode.ARGMAX`) rollout as a `RolloutFn` for `evaluate_split`.
+def model_rollout_fn(agent: Agent, rollout_config: RolloutConfig, params: Any, num_slots: int | None = None,
+                     mode: Mode = Mode.ARGMAX) -> RolloutFn:
+    """A trained agent's greedy (`Mode.ARGMAX`) rollout as a `RolloutFn` for `evaluate_split`
+    (or, with `mode=Mode.TEACHER`, its supervision's; see `evaluate_teacher`).
 
     Its statistics: `graph_overflow`, `stopped` and `jumped` (counted), `invalid_steps`,
     `decisions`, `graph_nodes`, `moves`, `jumps` and `backtracks` (averaged) per episode, and
     the top-K ranker's counts where it has one (`decision_statistics`). `params` are traced, not compiled in. With
     `num_slots`, each batch is streamed through that many slots (`rollout.rollout_stream`: the
-    same results, less work when episodes end at different decisions; see `stream_slots`).
+    same results, less work when episodes end at different decisions; see `stream_slots`;
+    greedy rollouts only).
     """
-    return jax.tree_util.Partial(_model_rollout(agent, rollout_config, num_slots), params)
+    if num_slots is not None and mode is not Mode.ARGMAX:
+        raise ValueError(f"a streamed rollout is greedy only, got mode {mode.value!r}")
+    return jax.tree_util.Partial(_model_rollout(agent, rollout_config, num_slots, mode), params)
+
+
+def decision_summary(result: SplitResult) -> dict[str, float | int | None]:
+    """How an agent moved over a split, from a model rollout's per-episode statistics
+    (`decision_statistics`): decisions per episode, the shares of moves that were jumps (more
+    than one hop) and backtracks (to a node that entered the graph earlier), the episodes with a
+    jump and their SR against the others', graph overflows, and the top-K ranker's dropped
+    share where it has one."""
+    per = result.per_episode
+    moves, jumps, backtracks = (np.asarray(per[k], np.float64) for k in ("moves", "jumps", "backtracks"))
+    jumped = np.asarray(per["jumped"], bool)
+    success = np.asarray(per["success"], np.float64)
+    total_moves = max(moves.sum(), 1.0)
+    return {
+        "decisions_per_episode": float(np.mean(per["decisions"])),
+        "jump_share_of_moves": float(jumps.sum() / total_moves),
+        "backtrack_share_of_moves": float(backtracks.sum() / total_moves),
+        "episodes_with_jump": float(jumped.mean()),
+        "sr_with_jump": float(success[jumped].mean()) if jumped.any() else None,
+        "sr_without_jump": float(success[~jumped].mean()) if (~jumped).any() else None,
+        "graph_overflows": int(np.sum(per["graph_overflow"])),
+    } | ({} if "ranker_targets" not in per else {
+        # Decisions whose reference neighbour (the local baseline's target) top-K left out.
+        "ranker_dropped_share": float(np.sum(per["ranker_dropped"]) / max(np.sum(per["ranker_targets"]), 1)),
+    })
+
+
+def evaluate_teacher(
+    cfg: Config,
+    dataset: Dataset,
+    splits: Sequence[str],
+    *,
+    max_episodes: int | None = None,
+    out_dir: str | pathlib.Path | None = None,
+    progress: bool = True,
+) -> dict[str, dict[str, Any]]:
+    """`egp teacher`: the agent that takes its supervision's target at every decision (not jittable).
+
+    The policy `cfg` trains, with its action space (local or global), graph, route walking and
+    supervision rule, but every action is the imitation target (`Mode.TEACHER`): what a
+    perfect imitator of that supervision would do. Its scores bound what training on the
+    supervision can teach, and its decision statistics say whether the targets ever ask for a
+    graph jump. The parameters are a fresh initialisation (seed `cfg.seed`); they matter only
+    where the top-K ranker drops neighbours (`top_k` below the largest degree), which is then
+    ranked by untrained logits (warned). `dataset` must hold `splits`, and `cfg` the dataset's
+    vocabulary size (`egp_jax.training.state.effective_config`).
+
+    Returns: split -> the standard summary plus `decisions` (`decision_summary`). With
+    `out_dir`, writes `teacher_<name>_<split>_submission.json` / `_metrics.json` there.
+    """
+    top_k = cfg.rollout.top_k
+    if top_k is not None and top_k < dataset.sim_params.max_degree and cfg.agent.policy is not PolicyKind.LOCAL:
+        warnings.warn(f"top_k={top_k} is below the largest degree ({dataset.sim_params.max_degree}): the teacher's "
+                      f"graph keeps the neighbours an untrained ranker scores highest", stacklevel=2)
+    agent = state_lib.make_agent(cfg)
+    params = state_lib.fresh_train_state(cfg, dataset, None).params
+    fn = model_rollout_fn(agent, cfg.rollout, params, mode=Mode.TEACHER)
+    summaries = {}
+    for split in splits:
+        result = evaluate_split(fn, dataset, split, batch_size=cfg.eval_batch_size, key=runs.eval_key(cfg),
+                                max_episodes=max_episodes, progress=progress)
+        result.summary["decisions"] = decision_summary(result)
+        if out_dir is not None:
+            write_result(result, out_dir, f"teacher_{cfg.name}")
+        summaries[split] = result.summary
+    return summaries
 
 
 def evaluate_run(

@@ -16,6 +16,7 @@ from egp_jax import presets as configs
 from egp_jax.agent.networks import PolicyKind
 from egp_jax.config import Config
 from egp_jax.evaluation import evaluate
+from egp_jax.evaluation.evaluate import decision_summary
 from egp_jax.training import parallel, runs, train
 from egp_jax.training import state as state_lib
 from experiments.results.records import Records, machine, row_config, row_fingerprint, timestamp
@@ -116,27 +117,6 @@ def evaluate_best(run_dir: pathlib.Path, splits: tuple[str, ...], progress: bool
         out[split] = {"metrics": _metrics_of(result.summary), "decisions": decision_summary(result),
                       "num_episodes": int(result.summary["num_episodes"])}
     return {"step": run.step, "splits": out}
-
-
-def decision_summary(result: evaluate.SplitResult) -> dict[str, float]:
-    """How the agent moved over a split (see `evaluate.decision_statistics`)."""
-    per = result.per_episode
-    moves, jumps, backtracks = (np.asarray(per[k], np.float64) for k in ("moves", "jumps", "backtracks"))
-    jumped = np.asarray(per["jumped"], bool)
-    success = np.asarray(per["success"], np.float64)
-    total_moves = max(moves.sum(), 1.0)
-    return {
-        "decisions_per_episode": float(np.mean(per["decisions"])),
-        "jump_share_of_moves": float(jumps.sum() / total_moves),
-        "backtrack_share_of_moves": float(backtracks.sum() / total_moves),
-        "episodes_with_jump": float(jumped.mean()),
-        "sr_with_jump": float(success[jumped].mean()) if jumped.any() else None,
-        "sr_without_jump": float(success[~jumped].mean()) if (~jumped).any() else None,
-        "graph_overflows": int(np.sum(per["graph_overflow"])),
-    } | ({} if "ranker_targets" not in per else {
-        # Decisions whose reference neighbour (the local baseline's target) top-K left out.
-        "ranker_dropped_share": float(np.sum(per["ranker_dropped"]) / max(np.sum(per["ranker_targets"]), 1)),
-    })
 
 
 def run_trained_seed(table: Table, row: Row, seed: int, out_dir: pathlib.Path, data_dir: str | None,
