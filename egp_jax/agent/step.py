@@ -13,10 +13,11 @@ function of one unbatched episode that a test or a benchmark can call by itself:
 4. `known_routes` and `supervision_target`: the route over the known graph to every slot the
    policy may choose (`routed_slots`), and the imitation target (`egp_jax.agent.supervision`);
 5. `choose_action` and `walk`: sample (training, student forcing), take the argmax
-   (evaluation) or the target (the teacher, a diagnostic); STOP ends the episode, a graph jump walks the shortest known route to the
-   chosen node, every hop a simulator step and a trajectory entry. The decoder updates of the
-   jump's intermediate hops are returned as pending (`Hop`) and applied by `update_along_route`
-   (`decision_step`) or, in training, by the driver at batch level.
+   (evaluation) or the target (the teacher, a diagnostic); STOP ends the episode, a graph
+   jump walks the shortest known route to the chosen node, every hop a simulator step and a
+   trajectory entry. The decoder updates of the jump's intermediate hops are returned as
+   pending (`Hop`) and applied by `update_along_route` (`decision_step`) or, in training, by
+   the driver at batch level.
 
 A finished episode is a no-op. Nothing inside touches Python objects; viewpoint names are
 mapped back only when trajectories are written out (`egp_jax.env.trajectory.to_submission`).

@@ -357,7 +357,7 @@ def evaluate_teacher(
     `out_dir`, writes `teacher_<name>_<split>_submission.json` / `_metrics.json` there.
     """
     top_k = cfg.rollout.top_k
-    if top_k is not None and top_k < dataset.sim_params.max_degree and cfg.agent.policy is not PolicyKind.LOCAL:
+    if top_k < dataset.sim_params.max_degree and cfg.agent.policy is not PolicyKind.LOCAL:
         warnings.warn(f"top_k={top_k} is below the largest degree ({dataset.sim_params.max_degree}): the teacher's "
                       f"graph keeps the neighbours an untrained ranker scores highest", stacklevel=2)
     agent = state_lib.make_agent(cfg)
