@@ -208,6 +208,7 @@ def test_the_teacher_of_shortest_path_supervision_walks_the_shortest_path(datase
     assert summary["num_episodes"] == len(dataset.splits["val_unseen"])
     assert summary["success_rate"] == 1.0 and summary["spl"] == pytest.approx(1.0, abs=1e-6)
     assert summary["decisions"]["jump_share_of_moves"] == 0.0 and summary["num_graph_overflow"] == 0
+    assert summary["decisions"]["target_jump_share_of_decisions"] == 0.0  # its targets are its actions
     offline = _score_file(data_dir, "val_unseen", scoring.read_submission(
         tmp_path / "teacher_tiny_val_unseen_submission.json"))
     assert offline["spl"] == pytest.approx(1.0, abs=1e-4)

@@ -72,6 +72,11 @@ def test_actions_and_targets_are_valid(rolled):
         t = np.take_along_axis(out.action_mask, out.target[..., None], -1)[..., 0]
         assert a[out.active].all() and t[out.active].all()
         assert np.isfinite(out.logits).all()
+        # The target's route length: the hops walked where the agent took the target (0 at STOP).
+        took = out.active & (out.action == out.target)
+        assert (took & ~out.stop).any()
+        np.testing.assert_array_equal(out.target_hops[took], out.route_hops[took])
+        assert not out.target_hops[~out.active].any()
 
 
 def test_local_agent_moves_one_hop_per_decision(rolled):

@@ -76,6 +76,7 @@ class RolloutOutput:
     stopped: jax.Array  # [B] bool ended by STOP (not by running out of decisions)
     num_invalid_steps: jax.Array  # [B] int32 simulator steps refused (must be 0)
     ranker: RankerRecord | None = None  # fields [B, T, ...]: the top-K ranker's scores and targets, where recorded
+    target_hops: jax.Array | None = None  # [B, T] int32 hops of each target's known route (the jitted drivers)
 
 
 def _fill_after_end(records: DecisionRecord, num_steps: jax.Array, graph: PlannerGraph) -> DecisionRecord:
@@ -263,7 +264,7 @@ def _output(carry: EpisodeCarry, records: DecisionRecord) -> RolloutOutput:
         num_nodes=records.num_nodes, route_hops=records.route_hops, action_added=records.action_added,
         graph_overflow=carry.graph.overflow, num_dropped=carry.graph.num_dropped,
         stopped=jnp.any(records.stop, axis=1), num_invalid_steps=carry.sim_state.num_invalid_steps,
-        ranker=records.ranker,
+        ranker=records.ranker, target_hops=records.target_hops,
     )
 
 

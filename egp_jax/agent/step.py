@@ -192,6 +192,7 @@ class DecisionRecord:
     num_nodes: jax.Array  # [] int32 graph nodes after expansion
     route_hops: jax.Array  # [] int32 hops walked for this action
     action_added: jax.Array  # [] int32 decision at which the chosen node entered the graph (earlier: a backtrack)
+    target_hops: jax.Array  # [] int32 hops of the target's known route (0: STOP; more than 1: a jump)
     ranker: RankerRecord | None = None  # where `RolloutConfig.ranker_weight` > 0
 
 
@@ -560,6 +561,7 @@ def decide(ctx: Context, carry: EpisodeCarry, step: jax.Array) -> tuple[EpisodeC
         stop=stop & active, num_nodes=jnp.sum(graph.node_mask.astype(jnp.int32)),
         route_hops=jnp.where(stop | ~active, 0, jnp.sum(action_hop_mask.astype(jnp.int32))),
         action_added=graph.step_added[action],
+        target_hops=jnp.sum(routes.hop_mask[jnp.argmax(routes.slots == target)].astype(jnp.int32)),
         ranker=ranker_record(ctx, carry, seen, graph) if _records_ranker(ctx.agent, cfg, ctx.sim_params) else None,
     )
     record = select(active, record, inactive_record(carry.graph, record.ranker))
@@ -581,7 +583,7 @@ def inactive_record(graph: PlannerGraph, ranker: RankerRecord | None = None) -> 
         logits=jnp.full((n,), LARGE_NEGATIVE), action_mask=jnp.zeros((n,), bool), action=graph.current,
         target=graph.current, active=jnp.zeros((), bool), stop=jnp.zeros((), bool),
         num_nodes=jnp.sum(graph.node_mask.astype(jnp.int32)), route_hops=jnp.zeros((), jnp.int32),
-        action_added=graph.step_added[graph.current], ranker=ranker,
+        action_added=graph.step_added[graph.current], target_hops=jnp.zeros((), jnp.int32), ranker=ranker,
     )
 
 

@@ -251,7 +251,8 @@ def decision_statistics(out: rollout.RolloutOutput) -> dict[str, jax.Array]:
     `moves`: decisions that did not STOP; `jumps`: moves of more than one hop (a graph jump to
     a node not adjacent to the agent); `backtracks`: moves to a node that entered the graph at
     an earlier decision (an option passed up before, or, for the local agent, a visited
-    neighbour); `jumped`: the episode made at least one jump. Where the rollout trains a top-K
+    neighbour); `jumped`: the episode made at least one jump; `target_jumps`: decisions whose
+    supervision target (at the states the agent reached) was a jump. Where the rollout trains a top-K
     ranker (`RolloutConfig.ranker_loss`), also `ranker_targets`: decisions whose one-hop
     (local baseline's) target is a neighbour, and `ranker_dropped`: those whose target neighbour
     the expansion left out of the graph.
@@ -263,7 +264,9 @@ def decision_statistics(out: rollout.RolloutOutput) -> dict[str, jax.Array]:
     return {
         "moves": count(moves), "jumps": count(jumps), "backtracks": count(moves & (out.action_added < steps)),
         "jumped": jnp.any(jumps, axis=1),
-    } | ({} if out.ranker is None else {
+    } | ({} if out.target_hops is None else {
+        "target_jumps": count(out.active & (out.target_hops > 1)),
+    }) | ({} if out.ranker is None else {
         "ranker_targets": count(out.active & (out.ranker.target < out.ranker.logits.shape[-1] - 1)),
         "ranker_dropped": count(out.active & ~out.ranker.in_graph),
     })
@@ -312,8 +315,8 @@ def decision_summary(result: SplitResult) -> dict[str, float | int | None]:
     """How an agent moved over a split, from a model rollout's per-episode statistics
     (`decision_statistics`): decisions per episode, the shares of moves that were jumps (more
     than one hop) and backtracks (to a node that entered the graph earlier), the episodes with a
-    jump and their SR against the others', graph overflows, and the top-K ranker's dropped
-    share where it has one."""
+    jump and their SR against the others', graph overflows, the share of decisions whose
+    supervision target was a jump, and the top-K ranker's dropped share where it has one."""
     per = result.per_episode
     moves, jumps, backtracks = (np.asarray(per[k], np.float64) for k in ("moves", "jumps", "backtracks"))
     jumped = np.asarray(per["jumped"], bool)
@@ -327,7 +330,10 @@ def decision_summary(result: SplitResult) -> dict[str, float | int | None]:
         "sr_with_jump": float(success[jumped].mean()) if jumped.any() else None,
         "sr_without_jump": float(success[~jumped].mean()) if (~jumped).any() else None,
         "graph_overflows": int(np.sum(per["graph_overflow"])),
-    } | ({} if "ranker_targets" not in per else {
+    } | ({} if "target_jumps" not in per else {
+        # How often the supervision, at the states this agent reached, asked for a jump.
+        "target_jump_share_of_decisions": float(np.sum(per["target_jumps"]) / max(np.sum(per["decisions"]), 1)),
+    }) | ({} if "ranker_targets" not in per else {
         # Decisions whose reference neighbour (the local baseline's target) top-K left out.
         "ranker_dropped_share": float(np.sum(per["ranker_dropped"]) / max(np.sum(per["ranker_targets"]), 1)),
     })
