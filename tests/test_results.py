@@ -202,6 +202,22 @@ def test_the_report_shows_how_often_top_k_dropped_the_next_reference_neighbour(f
     assert row and row[0].rstrip().endswith("| 12.5 ± 0.0 |"), text
 
 
+def test_the_differences_judge_the_metrics_a_table_compares(finished, data_dir, tmp_path):
+    import dataclasses
+
+    base, _ = finished
+    (tmp_path / "docs" / "tiny").mkdir(parents=True)
+    (tmp_path / "docs" / "tiny" / "results.json").write_text((base / "docs" / "tiny" / "results.json").read_text())
+    table = dataclasses.replace(results.get_table("tiny"), compared=("nDTW",))
+    results.run_table(table, out=tmp_path / "runs", record=tmp_path / "docs", data_dir=str(data_dir),
+                      progress=False, report_only=True)
+    lines = [line for line in (tmp_path / "docs" / "tiny" / "table.md").read_text().splitlines()
+             if ", at convergence: " in line]
+    assert lines and all(" nDTW, at convergence" in line for line in lines), lines
+    assert {"SR", "SPL"} <= set(results.get_table("main").compared)
+    assert {"nDTW", "CLS"} <= set(results.get_table("r4r_novision").compared)
+
+
 def test_a_table_killed_mid_row_resumes_to_the_same_result(finished, data_dir, tmp_path, monkeypatch):
     """The trained row dies while it saves its last checkpoint; the next call resumes the run
     from the checkpoint before and records what the uninterrupted table recorded.

@@ -146,7 +146,7 @@ def format_report(table: Table, records: Records, summary: dict) -> str:
                 continue
             for split in table.splits:
                 for c, k, s in cols:
-                    if c not in ("SR", "SPL"):
+                    if c not in table.compared:
                         continue
                     n = min(len(rows[row.name]["seeds"]), len(rows[base]["seeds"]))
                     d = difference(rows[row.name]["at_convergence"][split][k], rows[base]["at_convergence"][split][k], s, n)
@@ -177,20 +177,23 @@ def format_report(table: Table, records: Records, summary: dict) -> str:
         lines.append("")
     off_rows = [r for r in table.rows if "jumps_off" in rows[r.name]]
     if off_rows:
+        shown = [(c, k, s) for c, k, s in METRICS if c in table.compared]
+        key_of = {k: c for c, k, _ in METRICS}
+        judged = [(key_of[k], k) for k in dict.fromkeys(("success_rate", select_metric(table)))]
         lines.extend(["## Diagnostic: the trained EGP agent with its jumps disabled at test time", "",
                       "The same best checkpoints, evaluated again with `rollout.max_jump_hops=1` (the actions cut "
                       "to the frontier nodes one hop away and STOP; no jump and no return to an earlier frontier).", "",
-                      "| agent | split | SR with jumps | SR jumps off | SPL with jumps | SPL jumps off | "
-                      "SR: off − with | seeds |", "|---|---|---|---|---|---|---|---|"])
+                      "| agent | split | " + " | ".join(f"{c} with jumps | {c} jumps off" for c, _, _ in shown) + " | "
+                      + " | ".join(f"{c}: off − with" for c, _ in judged) + " | seeds |",
+                      "|---|---|" + "---|---|" * len(shown) + "---|" * len(judged) + "---|"])
         for r in off_rows:
             d = rows[r.name]["jumps_off"]
             for split in table.splits:
                 w, o = d["with"][split], d["without"][split]
-                lines.append(f"| {r.label} | {split} | {_fmt(w['success_rate'][0] * 100, w['success_rate'][1] * 100)} | "
-                             f"{_fmt(o['success_rate'][0] * 100, o['success_rate'][1] * 100)} | "
-                             f"{_fmt(w['spl'][0] * 100, w['spl'][1] * 100)} | {_fmt(o['spl'][0] * 100, o['spl'][1] * 100)} | "
-                             f"{difference(o['success_rate'], w['success_rate'], 100.0, len(d['seeds']))} | "
-                             f"{len(d['seeds'])} |")
+                cells = [f"{_fmt(w[k][0] * s, w[k][1] * s)} | {_fmt(o[k][0] * s, o[k][1] * s)}" for _, k, s in shown]
+                diffs = [difference(o[k], w[k], 100.0, len(d["seeds"])) for _, k in judged]
+                lines.append(f"| {r.label} | {split} | " + " | ".join(cells) + " | " + " | ".join(diffs)
+                             + f" | {len(d['seeds'])} |")
         lines.append("")
     step_s = records.data.get("step_seconds")
     if step_s:

@@ -51,6 +51,7 @@ class Table:
     data_dir: str | None = None  # overrides every row's data.data_dir
     overrides: tuple[str, ...] = ()  # applied to every trained row
     metrics: tuple[str, ...] = ("TL", "NE", "SR", "OSR", "SPL", "nDTW")
+    compared: tuple[str, ...] = ("SR", "SPL")  # the metrics the "Differences" section judges
     data_note: str = ""
     prepare: Callable[[str | None], None] | None = None  # builds the data folder if missing
 
@@ -103,6 +104,9 @@ TABLES: dict[str, Table] = {
         baseline="r4r_cpu_local",
         overrides=("data.max_eval_episodes=2000",),
         metrics=("TL", "NE", "SR", "SPL", "nDTW", "SDTW", "CLS"),
+        # R4R's references are long detours: fidelity to the path (nDTW, SDTW, CLS) is what it
+        # measures, beside success.
+        compared=("SR", "SPL", "nDTW", "SDTW", "CLS"),
         data_note=("R4R built by `egp r4r` from real R2R into `data/r4r/R4R/` (train 233,532 / val_seen 1,035 / "
                    "val_unseen 45,234 instructions), the real graphs and vocabulary, angle features only; val_seen "
                    "whole, val_unseen its first 2,000 instructions in file order (path ids ascending)"),
