@@ -178,20 +178,19 @@ def format_report(table: Table, records: Records, summary: dict) -> str:
     off_rows = [r for r in table.rows if "jumps_off" in rows[r.name]]
     if off_rows:
         shown = [(c, k, s) for c, k, s in METRICS if c in table.compared]
-        key_of = {k: c for c, k, _ in METRICS}
-        judged = [(key_of[k], k) for k in dict.fromkeys(("success_rate", select_metric(table)))]
+        judged = [(c, k, s) for c, k, s in METRICS if k in ("success_rate", select_metric(table))]
         lines.extend(["## Diagnostic: the trained EGP agent with its jumps disabled at test time", "",
                       "The same best checkpoints, evaluated again with `rollout.max_jump_hops=1` (the actions cut "
                       "to the frontier nodes one hop away and STOP; no jump and no return to an earlier frontier).", "",
                       "| agent | split | " + " | ".join(f"{c} with jumps | {c} jumps off" for c, _, _ in shown) + " | "
-                      + " | ".join(f"{c}: off − with" for c, _ in judged) + " | seeds |",
+                      + " | ".join(f"{c}: off − with" for c, _, _ in judged) + " | seeds |",
                       "|---|---|" + "---|---|" * len(shown) + "---|" * len(judged) + "---|"])
         for r in off_rows:
             d = rows[r.name]["jumps_off"]
             for split in table.splits:
                 w, o = d["with"][split], d["without"][split]
                 cells = [f"{_fmt(w[k][0] * s, w[k][1] * s)} | {_fmt(o[k][0] * s, o[k][1] * s)}" for _, k, s in shown]
-                diffs = [difference(o[k], w[k], 100.0, len(d["seeds"])) for _, k in judged]
+                diffs = [difference(o[k], w[k], s, len(d["seeds"])) for _, k, s in judged]
                 lines.append(f"| {r.label} | {split} | " + " | ".join(cells) + " | " + " | ".join(diffs)
                              + f" | {len(d['seeds'])} |")
         lines.append("")
