@@ -55,6 +55,13 @@ def test_budget_grows_in_evaluation_multiples_up_to_the_cap(trained, expected):
     assert results.next_budget(results.Budget(3000, 9000), trained, eval_every=200) == expected
 
 
+def test_the_plateau_mean_averages_the_last_quarter_and_picks_nothing():
+    curve = _curve([0.1, 0.3, 0.5, 0.4, 0.45, 0.42, 0.44, 0.40])  # steps 100..800: the last quarter is 700, 800
+    assert results.last_quarter_mean(curve, "val_unseen", "spl") == pytest.approx(0.42)
+    assert results.last_quarter_mean(curve, "val_unseen", "ndtw") is None  # not evaluated: no number
+    assert results.last_quarter_mean([], "val_unseen", "spl") is None
+
+
 def test_training_seconds_add_the_windows_of_a_log():
     events = [{"event": "compile", "step": 1}, {"event": "train", "step": 20, "s_per_step": 0.5},
               {"event": "eval", "step": 20}, {"event": "train", "step": 40, "s_per_step": 0.25}]
@@ -120,6 +127,11 @@ def test_a_table_finishes_and_writes_records_report_and_pictures(finished):
     assert summary["equal_time"] is not None
     table = (base / "docs" / "tiny" / "table.md").read_text()
     assert "At convergence" in table and "At equal training time" in table and "EGP (tiny)" in table
+    # The plateau section: the mean SPL of the evaluations after step 6 of 8, and how many there were.
+    after = [p["eval"]["val_unseen"]["spl"] for p in tiny["curve"] if p["step"] > 6]
+    plateau = [line for line in table.splitlines() if line.startswith("| EGP (tiny) | ")
+               and line.rstrip().endswith(f"| [{len(tiny['curve'])}] |")]
+    assert after and plateau and f"| {100 * sum(after) / len(after):.1f} ± 0.0 |" in plateau[0], table
     for name in ("tiny.png", "tiny_curves.png"):
         assert (base / "docs" / "tiny" / name).read_bytes()[:8] == PNG_SIGNATURE
 

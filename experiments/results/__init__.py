@@ -47,7 +47,7 @@ from experiments.results.records import (
 )
 from experiments.results.runner import (
     CONVERGED_FRACTION, JUMPS_OFF, best_evaluation, converged, diagnose_jumps_off, evaluate_best, eval_curve,
-    measure_step_times, next_budget, run_reference_seed, run_trained_seed, train_to_convergence,
+    last_quarter_mean, measure_step_times, next_budget, run_reference_seed, run_trained_seed, train_to_convergence,
 )
 from experiments.results.report import difference, format_report, plot_curves, plot_table, summarize, write_report
 from experiments.results.driver import run_table
@@ -77,6 +77,7 @@ __all__ = [
     "diagnose_jumps_off",
     "evaluate_best",
     "eval_curve",
+    "last_quarter_mean",
     "measure_step_times",
     "next_budget",
     "run_reference_seed",

@@ -9,7 +9,7 @@ import numpy as np
 
 from egp_jax.training import train
 from experiments.results.records import Records, select_metric
-from experiments.results.runner import best_evaluation
+from experiments.results.runner import CONVERGED_FRACTION, best_evaluation, last_quarter_mean
 from experiments.results.tables import METRICS, Table
 
 def _stats(values: list[float]) -> tuple[float, float]:
@@ -51,6 +51,10 @@ def summarize(table: Table, records: Records) -> dict:
             rows_out[row.name]["iterations"] = [r["iterations"] for r in seeds]
             rows_out[row.name]["converged"] = [r["converged"] for r in seeds]
             rows_out[row.name]["train_seconds_measured"] = _stats([r["train_seconds"] for r in seeds])
+            rows_out[row.name]["last_quarter"] = {
+                key: _stats([last_quarter_mean(r["curve"], table.score_split, key) for r in seeds])
+                for _, key, _ in METRICS}
+            rows_out[row.name]["evaluations"] = [len(r["curve"]) for r in seeds]
             decisions = {split: {k: _stats([r["eval"][split]["decisions"][k] for r in seeds])
                                  for k in seeds[0]["eval"][split]["decisions"]} for split in table.splits}
             rows_out[row.name]["decisions"] = decisions
@@ -155,6 +159,27 @@ def format_report(table: Table, records: Records, summary: dict) -> str:
                         d2 = difference(eq["rows"][row.name]["metrics"][split][k], eq["rows"][base]["metrics"][split][k], s, n)
                         line += f"; at equal time: {d2}"
                     lines.append(line)
+        lines.append("")
+    plateau_rows = [r for r in table.rows if "last_quarter" in rows[r.name]]
+    if plateau_rows:
+        shown = [(c, k, s) for c, k, s in METRICS if c in table.compared]
+        base_q = rows.get(base, {}).get("last_quarter")
+        lines.extend([f"## Without the best-checkpoint pick ({table.score_split}, each seed's mean over the "
+                      f"evaluations after the first {CONVERGED_FRACTION:.0%} of its run)", "",
+                      "The best of a run's evaluations on the split that picks it overstates the run, and the more "
+                      "evaluations a run had, the more; the mean over the converged plateau picks nothing.", "",
+                      "| agent | " + " | ".join(c for c, _, _ in shown) + " | evaluations per seed |"
+                      + (" " + " | ".join(f"{c} − `{base}`" for c, _, _ in shown) + " |" if base_q else ""),
+                      "|---|" + "---|" * len(shown) + "---|" + ("---|" * len(shown) if base_q else "")])
+        for r in plateau_rows:
+            q = rows[r.name]["last_quarter"]
+            cells = [_fmt(q[k][0] * s, q[k][1] * s) for _, k, s in shown]
+            line = f"| {r.label} | " + " | ".join(cells) + f" | {rows[r.name]['evaluations']} |"
+            if base_q:
+                n = min(len(rows[r.name]["seeds"]), len(rows[base]["seeds"]))
+                line += " " + " | ".join("" if r.name == base else difference(q[k], base_q[k], s, n)
+                                         for _, k, s in shown) + " |"
+            lines.append(line)
         lines.append("")
     dec_rows = [r for r in table.rows if "decisions" in rows[r.name]]
     if dec_rows:

@@ -62,6 +62,19 @@ def converged(curve: list[dict], split: str = SCORE_SPLIT, metric: str = "spl") 
     return best is not None and best["step"] <= CONVERGED_FRACTION * curve[-1]["step"]
 
 
+def last_quarter_mean(curve: list[dict], split: str, key: str) -> float | None:
+    """Mean of `split` `key` over the evaluations after the first `CONVERGED_FRACTION` of the
+    run: the converged plateau, with no checkpoint picked. The best of many noisy evaluations
+    overstates a run, the more so the more evaluations it had (longer runs); this mean does not."""
+    if not curve:
+        return None
+    values = [p["eval"][split].get(key) for p in curve
+              if p["step"] > CONVERGED_FRACTION * curve[-1]["step"] and split in p["eval"]]
+    if not values or any(v is None for v in values):
+        return None
+    return float(np.mean(values))
+
+
 def next_budget(budget: Budget, trained: int, eval_every: int) -> int | None:
     """The grown iteration budget (a multiple of `eval_every`), or None at the cap."""
     if trained >= budget.max_iterations:
