@@ -99,6 +99,7 @@ def difference(a: tuple[float, float], b: tuple[float, float], scale: float, num
 
 def format_report(table: Table, records: Records, summary: dict) -> str:
     cols = [(c, k, s) for c, k, s in METRICS if c in table.metrics]
+    compared = [(c, k, s) for c, k, s in METRICS if c in table.compared]  # what the judged sections show
     rows = summary["rows"]
     lines = [f"# {table.name}: {table.title}", "",
              f"Data: {table.data_note}. Command: `python -m experiments.results {table.name}`. "
@@ -149,9 +150,7 @@ def format_report(table: Table, records: Records, summary: dict) -> str:
             if row.name == base or "at_convergence" not in rows[row.name]:
                 continue
             for split in table.splits:
-                for c, k, s in cols:
-                    if c not in table.compared:
-                        continue
+                for c, k, s in compared:
                     n = min(len(rows[row.name]["seeds"]), len(rows[base]["seeds"]))
                     d = difference(rows[row.name]["at_convergence"][split][k], rows[base]["at_convergence"][split][k], s, n)
                     line = f"- {row.label} − `{base}`, {split} {c}, at convergence: {d}"
@@ -162,23 +161,22 @@ def format_report(table: Table, records: Records, summary: dict) -> str:
         lines.append("")
     plateau_rows = [r for r in table.rows if "last_quarter" in rows[r.name]]
     if plateau_rows:
-        shown = [(c, k, s) for c, k, s in METRICS if c in table.compared]
         base_q = rows.get(base, {}).get("last_quarter")
         lines.extend([f"## Without the best-checkpoint pick ({table.score_split}, each seed's mean over the "
                       f"evaluations after the first {CONVERGED_FRACTION:.0%} of its run)", "",
                       "The best of a run's evaluations on the split that picks it overstates the run, and the more "
                       "evaluations a run had, the more; the mean over the converged plateau picks nothing.", "",
-                      "| agent | " + " | ".join(c for c, _, _ in shown) + " | evaluations per seed |"
-                      + (" " + " | ".join(f"{c} − `{base}`" for c, _, _ in shown) + " |" if base_q else ""),
-                      "|---|" + "---|" * len(shown) + "---|" + ("---|" * len(shown) if base_q else "")])
+                      "| agent | " + " | ".join(c for c, _, _ in compared) + " | evaluations per seed |"
+                      + (" " + " | ".join(f"{c} − `{base}`" for c, _, _ in compared) + " |" if base_q else ""),
+                      "|---|" + "---|" * len(compared) + "---|" + ("---|" * len(compared) if base_q else "")])
         for r in plateau_rows:
             q = rows[r.name]["last_quarter"]
-            cells = [_fmt(q[k][0] * s, q[k][1] * s) for _, k, s in shown]
+            cells = [_fmt(q[k][0] * s, q[k][1] * s) for _, k, s in compared]
             line = f"| {r.label} | " + " | ".join(cells) + f" | {rows[r.name]['evaluations']} |"
             if base_q:
                 n = min(len(rows[r.name]["seeds"]), len(rows[base]["seeds"]))
                 line += " " + " | ".join("" if r.name == base else difference(q[k], base_q[k], s, n)
-                                         for _, k, s in shown) + " |"
+                                         for _, k, s in compared) + " |"
             lines.append(line)
         lines.append("")
     dec_rows = [r for r in table.rows if "decisions" in rows[r.name]]
@@ -202,19 +200,18 @@ def format_report(table: Table, records: Records, summary: dict) -> str:
         lines.append("")
     off_rows = [r for r in table.rows if "jumps_off" in rows[r.name]]
     if off_rows:
-        shown = [(c, k, s) for c, k, s in METRICS if c in table.compared]
         judged = [(c, k, s) for c, k, s in METRICS if k in ("success_rate", select_metric(table))]
         lines.extend(["## Diagnostic: the trained EGP agent with its jumps disabled at test time", "",
                       "The same best checkpoints, evaluated again with `rollout.max_jump_hops=1` (the actions cut "
                       "to the frontier nodes one hop away and STOP; no jump and no return to an earlier frontier).", "",
-                      "| agent | split | " + " | ".join(f"{c} with jumps | {c} jumps off" for c, _, _ in shown) + " | "
+                      "| agent | split | " + " | ".join(f"{c} with jumps | {c} jumps off" for c, _, _ in compared) + " | "
                       + " | ".join(f"{c}: off − with" for c, _, _ in judged) + " | seeds |",
-                      "|---|---|" + "---|---|" * len(shown) + "---|" * len(judged) + "---|"])
+                      "|---|---|" + "---|---|" * len(compared) + "---|" * len(judged) + "---|"])
         for r in off_rows:
             d = rows[r.name]["jumps_off"]
             for split in table.splits:
                 w, o = d["with"][split], d["without"][split]
-                cells = [f"{_fmt(w[k][0] * s, w[k][1] * s)} | {_fmt(o[k][0] * s, o[k][1] * s)}" for _, k, s in shown]
+                cells = [f"{_fmt(w[k][0] * s, w[k][1] * s)} | {_fmt(o[k][0] * s, o[k][1] * s)}" for _, k, s in compared]
                 diffs = [difference(o[k], w[k], s, len(d["seeds"])) for _, k, s in judged]
                 lines.append(f"| {r.label} | {split} | " + " | ".join(cells) + " | " + " | ".join(diffs)
                              + f" | {len(d['seeds'])} |")
