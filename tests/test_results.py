@@ -1,4 +1,5 @@
 """The result-table runner: convergence rule, records, resume after a kill, report files."""
+import dataclasses
 import json
 import os
 import pathlib
@@ -308,3 +309,18 @@ def test_the_jumps_off_diagnostic_adds_to_the_records_and_the_report(finished, d
     assert "jumps disabled at test time" in (tmp_path / "docs" / "tiny" / "table.md").read_text()
     assert "random" not in {k.split("/")[0] for k, r in json.loads(
         (tmp_path / "docs" / "tiny" / "results.json").read_text())["seeds"].items() if "jumps_off" in r}
+
+
+def test_step_times_pair_every_row_with_the_reference(finished, data_dir):
+    """Each row is timed alternating with the reference (here the table's first trained row,
+    the baseline `random` being no model), and its ratio is to the reference in those rounds."""
+    base, _ = finished
+    table = results.get_table("tiny")
+    tiny = table.row("tiny")
+    twin = dataclasses.replace(tiny, name="tiny_twin")
+    run_dir = base / "runs" / "tiny" / "tiny" / "seed0"
+    out = results.measure_step_times([(table, tiny, run_dir), (table, twin, run_dir)], str(data_dir),
+                                     reference=table.baseline, steps=2, rounds=2)
+    assert out["reference"] == "tiny" and set(out["rows"]) == {"tiny", "tiny_twin"}
+    assert out["rows"]["tiny"]["ratio"] == 1.0
+    assert out["rows"]["tiny_twin"]["ratio"] > 0 and out["rows"]["tiny_twin"]["median_s"] > 0

@@ -295,3 +295,33 @@ def test_more_devices_than_visible_is_an_error(data_dir, tmp_path):
     cfg = tiny_config(data_dir, devices=jax.device_count() + 1)
     with pytest.raises(ValueError, match="visible"):
         train.train(cfg, run_dir=tmp_path / "r", progress=False)
+
+
+def _memory_maps() -> int:
+    with open("/proc/self/maps") as f:
+        return sum(1 for _ in f)
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/maps"), reason="counts memory maps, a Linux /proc file")
+def test_released_programs_give_back_their_memory_maps(data_dir):
+    """A compiled step holds thousands of memory maps until `release_compiled_programs` drops
+    the cached step: a table of many models in one process must not run out of them."""
+    import gc
+    import weakref
+
+    cfg = tiny_config(data_dir)
+    dataset = train.prepare_dataset(cfg, progress=False)
+    cfg = state_lib.effective_config(cfg, dataset)
+    mesh = parallel.make_mesh(1)
+    step = state_lib.make_train_step(state_lib.make_agent(cfg), cfg.rollout, cfg.optim, mesh)
+    state = state_lib.fresh_train_state(cfg, dataset, mesh)
+    batch = parallel.shard_batch(dataset.splits["train"].batch(np.arange(cfg.batch_size)), mesh)
+    jax.block_until_ready(step(state, parallel.replicate(dataset.sim_params, mesh), batch))
+    compiled = weakref.ref(step)
+    del step
+    gc.collect()
+    assert compiled() is not None  # the cache keeps it, as training relies on
+    holding = _memory_maps()
+    train.release_compiled_programs()
+    assert compiled() is None
+    assert _memory_maps() < holding - 100, (holding, _memory_maps())

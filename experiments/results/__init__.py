@@ -24,8 +24,9 @@ table twice, with mean and standard deviation over seeds:
 * at convergence: every agent's best checkpoint;
 * at equal training time: each agent's best evaluation within the training time the fastest
   converging agent needed, where training time is iterations times the agent's step time
-  measured side by side in one process on this machine (`measure_step_times`), so the
-  comparison does not depend on what else the machine ran during the long runs.
+  measured in one process on this machine, each row alternating with the table's baseline
+  (`measure_step_times`), so the comparison does not depend on what else the machine ran
+  during the long runs.
 
 A difference between two rows is called a difference only when it exceeds twice the larger of
 their seeds' standard deviations; otherwise the report says "no measurable difference".

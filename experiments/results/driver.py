@@ -5,6 +5,7 @@ import dataclasses
 import pathlib
 import sys
 
+from egp_jax.training import train
 from experiments.results.records import Records, row_fingerprint
 from experiments.results.report import write_report
 from experiments.results.runner import diagnose_jumps_off, measure_step_times, run_reference_seed, run_trained_seed
@@ -50,6 +51,7 @@ def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, o
             owners[owner.name] = Records(owner, [d.parent / owner.name / "results.json" for d in reversed(dirs)])
         return owner, owner.row(row.name), owners[owner.name]
 
+    compiled_for = None  # the row whose compiled programs this process holds
     for row in table.rows:
         owner, owned, owner_records = owner_of(row)
         for seed in range(row.seeds):
@@ -57,6 +59,12 @@ def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, o
             rec = owner_records.get(owned, seed, fp)
             wanted = not (only and row.name not in only) and not (only_seeds is not None and seed not in only_seeds)
             if rec is None and not report_only and wanted:
+                if compiled_for not in (None, row.name):
+                    # Another model's programs must not pile up on this one's: a whole table in
+                    # one process would run out of memory maps (`train.release_compiled_programs`).
+                    # The last row's stay, for the step-time measurement below.
+                    train.release_compiled_programs()
+                compiled_for = row.name
                 where = owner.name if owner is not table else table.name
                 print(f"[{where}] {row.name} seed {seed}: running", file=sys.stderr)
                 rec = (run_trained_seed(owner, owned, seed, out / owner.name, data_dir, progress) if row.trained
@@ -76,7 +84,7 @@ def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, o
             measure == "always" or (measure == "auto" and complete and "step_seconds" not in records.data)):
         print(f"[{table.name}] measuring step times side by side", file=sys.stderr)
         runs_of = [(owner_of(r)[0], owner_of(r)[1], out / owner_of(r)[0].name / r.name / "seed0") for r in trained]
-        records.data["step_seconds"] = measure_step_times(runs_of, data_dir)
+        records.data["step_seconds"] = measure_step_times(runs_of, data_dir, reference=table.baseline)
         records.save()
     summary = write_report(table, records, dirs)
     print((dirs[-1] / "table.md").read_text())

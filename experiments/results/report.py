@@ -218,8 +218,14 @@ def format_report(table: Table, records: Records, summary: dict) -> str:
         lines.append("")
     step_s = records.data.get("step_seconds")
     if step_s:
-        per = ", ".join(f"{n} {v['median_s']:.3f} s" for n, v in step_s["rows"].items())
-        lines.append(f"Step times (median, side by side, {step_s['measured']}, {step_s['machine']['cpu']}, "
+        ref = step_s.get("reference")
+        if ref:  # each row alternated with the reference in one process
+            per = ", ".join(f"{n} {v['median_s']:.3f} s ({v['ratio']:.2f}x)" for n, v in step_s["rows"].items())
+            how = f"each row alternated with `{ref}` in one process, its ratio to `{ref}` in those rounds in brackets"
+        else:  # records measured before the pairing: every row alternated together
+            per = ", ".join(f"{n} {v['median_s']:.3f} s" for n, v in step_s["rows"].items())
+            how = "side by side"
+        lines.append(f"Step times (median, {how}, {step_s['measured']}, {step_s['machine']['cpu']}, "
                      f"{step_s['machine']['cores']} cores): {per}.")
     reported = [r for row in table.rows for r in records.current(row)]
     machines = sorted({(r["machine"]["cpu"], r["machine"]["cores"]) for r in reported})

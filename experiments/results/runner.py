@@ -179,6 +179,7 @@ def diagnose_jumps_off(table: Table, records: Records, out_dir: pathlib.Path, da
                 raise RuntimeError(f"{run_dir}: best checkpoint is step {best['step']}, the record's {rec['best_step']}")
             records.put(row, seed, dict(rec, jumps_off=best["splits"], updated=timestamp()))
             done += 1
+        train.release_compiled_programs()  # the next row is another model
     return done
 
 
@@ -207,17 +208,22 @@ def run_reference_seed(table: Table, row: Row, seed: int, data_dir: str | None) 
 # Step times, side by side
 
 
-def measure_step_times(rows: list[tuple[Table, Row, pathlib.Path]], data_dir: str | None,
+def measure_step_times(rows: list[tuple[Table, Row, pathlib.Path]], data_dir: str | None, reference: str | None = None,
                        steps: int = 8, rounds: int = 3) -> dict:
     """Median seconds per train step of each trained row (its table, the row, its seed-0 run
-    folder), measured in one process, the rows alternating (`rounds` x `steps` steps each, after
-    a compile and a warm-up step), with the parameters of the row's seed-0 run where it has a
-    checkpoint (a trained agent's routes, which set the route-update rounds, differ from an
-    untrained one's)."""
+    folder), each row measured in one process side by side with the reference row (`reference`
+    where it is among `rows`, else the first): `rounds` x `steps` steps of each, alternating the
+    two, after a compile and a warm-up step. `ratio` is a row's median over the reference's in
+    the same rounds, the number to compare across rows; a row's `median_s` comes from its own
+    rounds. The parameters are those of the row's seed-0 run where it has a checkpoint (a
+    trained agent's routes, which set the route-update rounds, differ from an untrained one's).
+
+    Only the reference's and one other row's programs are alive at a time: a dozen compiled
+    train steps side by side exceed the process's memory-map limit
+    (`train.release_compiled_programs`)."""
     import jax
 
-    setups = {}
-    for table, row, run_dir in rows:
+    def setup(table: Table, row: Row, run_dir: pathlib.Path):
         cfg = row_config(table, row, 0, data_dir)
         try:
             # Training's splits, so that the world, and with it the step's program, is training's.
@@ -237,19 +243,42 @@ def measure_step_times(rows: list[tuple[Table, Row, pathlib.Path]], data_dir: st
         sim_params = parallel.replicate(dataset.sim_params, mesh)
         state, metrics = step_fn(state, sim_params, batches[0])
         jax.block_until_ready(metrics)
-        setups[row.name] = (step_fn, state, sim_params, batches)
-    times: dict[str, list[float]] = {name: [] for name in setups}
-    for _ in range(rounds):
-        for name, (step_fn, state, sim_params, batches) in setups.items():
-            for batch in batches:
-                t = time.perf_counter()
-                state, metrics = step_fn(state, sim_params, batch)
-                jax.block_until_ready(metrics)
-                times[name].append(time.perf_counter() - t)
-            setups[name] = (step_fn, state, sim_params, batches)
+        return [step_fn, state, sim_params, batches]
+
+    def timed(live: list) -> list[float]:
+        step_fn, state, sim_params, batches = live
+        out = []
+        for batch in batches:
+            t = time.perf_counter()
+            state, metrics = step_fn(state, sim_params, batch)
+            jax.block_until_ready(metrics)
+            out.append(time.perf_counter() - t)
+        live[1] = state
+        return out
+
+    names = [row.name for _, row, _ in rows]
+    ref_name = reference if reference in names else names[0]
+    ref = setup(*rows[names.index(ref_name)])
+    times: dict[str, list[float]] = {ref_name: []}
+    ratios: dict[str, float] = {ref_name: 1.0}
+    others = [spec for spec in rows if spec[1].name != ref_name]
+    if not others:
+        for _ in range(rounds):
+            times[ref_name] += timed(ref)
+    for spec in others:
+        live = setup(*spec)
+        ref_t, row_t = [], []
+        for _ in range(rounds):
+            ref_t += timed(ref)
+            row_t += timed(live)
+        times[ref_name] += ref_t
+        times[spec[1].name] = row_t
+        ratios[spec[1].name] = float(np.median(row_t) / np.median(ref_t))
+        del live
+        train.release_compiled_programs(jax_caches=False)  # the reference's step stays referenced
     return {
-        "rows": {name: {"median_s": float(np.median(t)), "min_s": float(np.min(t)), "max_s": float(np.max(t))}
-                 for name, t in times.items()},
-        "steps_per_round": steps, "rounds": rounds, "measured": timestamp(), "machine": machine(),
-        "load_average": list(os.getloadavg()),
+        "rows": {name: {"median_s": float(np.median(times[name])), "min_s": float(np.min(times[name])),
+                        "max_s": float(np.max(times[name])), "ratio": ratios[name]} for name in names},
+        "reference": ref_name, "steps_per_round": steps, "rounds": rounds, "measured": timestamp(),
+        "machine": machine(), "load_average": list(os.getloadavg()),
     }
