@@ -59,7 +59,11 @@ def summarize(table: Table, records: Records) -> dict:
                                  for k in seeds[0]["eval"][split]["decisions"]} for split in table.splits}
             rows_out[row.name]["decisions"] = decisions
             if row.name in step_s:
-                rows_out[row.name]["step_seconds"] = step_s[row.name]["median_s"]
+                # Paired measurements: the row's ratio to the reference, in the reference's
+                # median seconds (the load drifts between pairs; a ratio does not).
+                ref = records.data["step_seconds"].get("reference")
+                v = step_s[row.name]
+                rows_out[row.name]["step_seconds"] = v["ratio"] * step_s[ref]["median_s"] if ref else v["median_s"]
             off = [r for r in seeds if "jumps_off" in r]
             if off:
                 rows_out[row.name]["jumps_off"] = {
