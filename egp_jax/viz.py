@@ -16,7 +16,6 @@ Matplotlib with the Agg backend; nothing here is jittable.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import pathlib
 import re
@@ -33,6 +32,7 @@ import numpy as np  # noqa: E402
 from egp_jax.agent import rollout  # noqa: E402
 from egp_jax.agent.networks import Agent  # noqa: E402
 from egp_jax.agent.rollout import Mode, RolloutConfig  # noqa: E402
+from egp_jax.compiled import per_model_cache  # noqa: E402
 from egp_jax.env.episodes import EpisodeBatch  # noqa: E402
 from egp_jax.env.world import SimParams  # noqa: E402
 from egp_jax.training import runs
@@ -193,7 +193,7 @@ def draw_episode(
     return out_path
 
 
-@functools.lru_cache(maxsize=None)
+@per_model_cache()
 def _jitted_episodes(agent: Agent, rollout_config: RolloutConfig):
     def one(params, sim_params, episode, key):
         return rollout.rollout_episode(agent, params, rollout_config, sim_params, episode, key, Mode.ARGMAX)

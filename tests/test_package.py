@@ -30,7 +30,7 @@ def test_importing_the_library_leaves_xla_flags_alone():
 import ast  # noqa: E402
 
 LAYERS = (
-    ("errors", "initializers", "xla_setup"),
+    ("errors", "initializers", "xla_setup", "compiled"),
     ("env",),
     ("planning",),
     ("agent",),

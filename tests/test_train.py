@@ -15,6 +15,7 @@ import numpy as np
 import optax
 import pytest
 
+from egp_jax import compiled
 from egp_jax import config as config_lib
 from egp_jax import presets as configs
 from egp_jax import xla_setup
@@ -317,11 +318,11 @@ def test_released_programs_give_back_their_memory_maps(data_dir):
     state = state_lib.fresh_train_state(cfg, dataset, mesh)
     batch = parallel.shard_batch(dataset.splits["train"].batch(np.arange(cfg.batch_size)), mesh)
     jax.block_until_ready(step(state, parallel.replicate(dataset.sim_params, mesh), batch))
-    compiled = weakref.ref(step)
+    held = weakref.ref(step)
     del step
     gc.collect()
-    assert compiled() is not None  # the cache keeps it, as training relies on
+    assert held() is not None  # the cache keeps it, as training relies on
     holding = _memory_maps()
-    train.release_compiled_programs()
-    assert compiled() is None
+    compiled.release_compiled_programs()
+    assert held() is None
     assert _memory_maps() < holding - 100, (holding, _memory_maps())

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -37,6 +36,7 @@ from flax import struct
 from egp_jax.agent import supervision
 from egp_jax.agent.networks import Agent, DecoderOutput, DecoderState, PolicyKind
 from egp_jax.agent.supervision import DtwRow, Supervision, TargetInputs
+from egp_jax.compiled import per_model_cache
 from egp_jax.env import simulator
 from egp_jax.env import trajectory as trajectory_lib
 from egp_jax.env.episodes import EpisodeBatch
@@ -624,7 +624,7 @@ def init_params(agent: Agent, config: RolloutConfig, sim_params: SimParams, epis
     return _jitted_init(agent, d, feature_size, location_dim)(key, episode.tokens, episode.token_mask, graph)
 
 
-@functools.lru_cache(maxsize=64)
+@per_model_cache(maxsize=64)
 def _jitted_init(agent: Agent, max_degree: int, feature_size: int, location_dim: int):
     # Jitted: initialising op by op would dispatch every planner op eagerly (tens of seconds).
     # Cached on the (hashable) agent and sizes, so that initialising the same model again in

@@ -12,7 +12,6 @@ parameters: those are traced, so evaluating new parameters reuses the compiled r
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import pathlib
 import warnings
@@ -26,6 +25,7 @@ import tqdm
 from egp_jax.agent import rollout
 from egp_jax.agent.networks import Agent, PolicyKind
 from egp_jax.agent.rollout import Mode, RolloutConfig
+from egp_jax.compiled import per_model_cache
 from egp_jax.config import Config
 from egp_jax.env import trajectory as trajectory_lib
 from egp_jax.env.dataset import DataConfig, Dataset, load_dataset
@@ -177,7 +177,7 @@ def reference_scan_hops(episodes: EpisodeSet, num_hops: int = reference_agents.R
     return max(episodes.max_path_len - 1, num_hops) + 1
 
 
-@functools.lru_cache(maxsize=None)
+@per_model_cache()
 def reference_rollout_fn(kind: str, max_hops: int, num_hops: int = reference_agents.RANDOM_HOPS) -> RolloutFn:
     """A reference agent as a `RolloutFn` (one function object per arguments: compiled once).
 
@@ -272,7 +272,7 @@ def decision_statistics(out: rollout.RolloutOutput) -> dict[str, jax.Array]:
     })
 
 
-@functools.lru_cache(maxsize=None)
+@per_model_cache()
 def _model_rollout(agent: Agent, rollout_config: RolloutConfig, num_slots: int | None, mode: Mode = Mode.ARGMAX):
     """One function object per (agent, rollout config, slots, mode), so that jit caches hit across calls."""
 

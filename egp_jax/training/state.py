@@ -29,6 +29,7 @@ from flax import struct
 from egp_jax.agent import rollout
 from egp_jax.agent.networks import Agent
 from egp_jax.agent.rollout import Mode, RolloutConfig
+from egp_jax.compiled import per_model_cache
 from egp_jax.config import Config, OptimConfig
 from egp_jax.env.dataset import Dataset
 from egp_jax.env.episodes import EpisodeBatch
@@ -122,7 +123,7 @@ def init_train_state(
     return _jitted_init(agent, rollout_config, optim, mesh)(sim_params, episode, key)
 
 
-@functools.lru_cache(maxsize=None)
+@per_model_cache()
 def _jitted_init(agent: Agent, rollout_config: RolloutConfig, optim: OptimConfig, mesh):
     # Cached on the (hashable) model description, so repeated runs in one process compile once.
     out_shardings = None if mesh is None else parallel.replicated_sharding(mesh)
@@ -173,7 +174,7 @@ def make_train_step(
     return _jitted_train_step(agent, rollout_config, optim, mesh)
 
 
-@functools.lru_cache(maxsize=None)
+@per_model_cache()
 def _jitted_train_step(agent: Agent, rollout_config: RolloutConfig, optim: OptimConfig, mesh):
     fn = functools.partial(train_step, agent, rollout_config, make_optimizer(optim))
     if mesh is None:

@@ -11,7 +11,6 @@ takes.
 from __future__ import annotations
 
 import dataclasses
-import gc
 import json
 import math
 import pathlib
@@ -24,7 +23,6 @@ import numpy as np
 import tqdm
 
 from egp_jax import config as config_lib
-from egp_jax.agent import step as agent_step
 from egp_jax.config import Config
 from egp_jax.env.dataset import Dataset, load_dataset
 from egp_jax.env.episodes import EpisodeSet
@@ -32,7 +30,6 @@ from egp_jax.errors import DataError
 from egp_jax.evaluation import evaluate
 from egp_jax.training import checkpoint as checkpoint_lib
 from egp_jax.training import parallel
-from egp_jax.training import state as state_lib
 from egp_jax.training.runs import CONFIG_FILE, CURVES_FILE, METRICS_FILE, eval_key, read_events, read_run_config
 from egp_jax.training.state import (
     StepMetrics,
@@ -99,24 +96,6 @@ def training_splits(cfg: Config) -> list[str]:
     capacity), so a program that must be training's own (e.g. a step timed apart from the run)
     loads the same ones."""
     return [cfg.data.train_split, *[s for s in cfg.data.eval_splits if s != cfg.data.train_split]]
-
-
-def release_compiled_programs(*, jax_caches: bool = True) -> None:
-    """Drops the compiled programs this package caches per model (train step, initialisers,
-    evaluation rollouts) and, with `jax_caches`, jax's own caches; a program still referenced
-    elsewhere stays alive.
-
-    Call it between models in one process. XLA's CPU backend maps every compiled program into
-    thousands of memory regions (about 7,000 for a `synth` train step) and Linux caps a process
-    at `vm.max_map_count` regions (65,530 by default), so a process that compiles a dozen
-    different models in turn fails with "LLVM compilation error: Cannot allocate memory".
-    """
-    for cached in (state_lib._jitted_train_step, state_lib._jitted_init, agent_step._jitted_init,
-                   evaluate._model_rollout, evaluate.reference_rollout_fn):
-        cached.cache_clear()
-    gc.collect()
-    if jax_caches:
-        jax.clear_caches()
 
 
 def config_differences(old: Config, new: Config) -> list[str]:

@@ -5,7 +5,7 @@ import dataclasses
 import pathlib
 import sys
 
-from egp_jax.training import train
+from egp_jax import compiled
 from experiments.results.records import Records, row_fingerprint
 from experiments.results.report import write_report
 from experiments.results.runner import diagnose_jumps_off, measure_step_times, run_reference_seed, run_trained_seed
@@ -61,9 +61,9 @@ def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, o
             if rec is None and not report_only and wanted:
                 if compiled_for not in (None, row.name):
                     # Another model's programs must not pile up on this one's: a whole table in
-                    # one process would run out of memory maps (`train.release_compiled_programs`).
+                    # one process would run out of memory maps (`compiled.release_compiled_programs`).
                     # The last row's stay, for the step-time measurement below.
-                    train.release_compiled_programs()
+                    compiled.release_compiled_programs()
                 compiled_for = row.name
                 where = owner.name if owner is not table else table.name
                 print(f"[{where}] {row.name} seed {seed}: running", file=sys.stderr)

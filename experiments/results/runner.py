@@ -11,6 +11,7 @@ import time
 
 import numpy as np
 
+from egp_jax import compiled
 from egp_jax import config as config_lib
 from egp_jax import presets as configs
 from egp_jax.agent.networks import PolicyKind
@@ -179,7 +180,7 @@ def diagnose_jumps_off(table: Table, records: Records, out_dir: pathlib.Path, da
                 raise RuntimeError(f"{run_dir}: best checkpoint is step {best['step']}, the record's {rec['best_step']}")
             records.put(row, seed, dict(rec, jumps_off=best["splits"], updated=timestamp()))
             done += 1
-        train.release_compiled_programs()  # the next row is another model
+        compiled.release_compiled_programs()  # the next row is another model
     return done
 
 
@@ -220,7 +221,7 @@ def measure_step_times(rows: list[tuple[Table, Row, pathlib.Path]], data_dir: st
 
     Only the reference's and one other row's programs are alive at a time: a dozen compiled
     train steps side by side exceed the process's memory-map limit
-    (`train.release_compiled_programs`)."""
+    (`compiled.release_compiled_programs`)."""
     import jax
 
     def setup(table: Table, row: Row, run_dir: pathlib.Path):
@@ -275,7 +276,7 @@ def measure_step_times(rows: list[tuple[Table, Row, pathlib.Path]], data_dir: st
         times[spec[1].name] = row_t
         ratios[spec[1].name] = float(np.median(row_t) / np.median(ref_t))
         del live
-        train.release_compiled_programs(jax_caches=False)  # the reference's step stays referenced
+        compiled.release_compiled_programs(jax_caches=False)  # the reference's step stays referenced
     return {
         "rows": {name: {"median_s": float(np.median(times[name])), "min_s": float(np.min(times[name])),
                         "max_s": float(np.max(times[name])), "ratio": ratios[name]} for name in names},
