@@ -1,5 +1,6 @@
 """Training: the batch order, the optimiser, the jitted step learns, run folders, resume and kill."""
 import dataclasses
+import gc
 import json
 import os
 import pathlib
@@ -7,6 +8,7 @@ import subprocess
 import sys
 import tempfile
 import textwrap
+import weakref
 
 import chex
 import jax
@@ -307,9 +309,6 @@ def _memory_maps() -> int:
 def test_released_programs_give_back_their_memory_maps(data_dir):
     """A compiled step holds thousands of memory maps until `release_compiled_programs` drops
     the cached step: a table of many models in one process must not run out of them."""
-    import gc
-    import weakref
-
     cfg = tiny_config(data_dir)
     dataset = train.prepare_dataset(cfg, progress=False)
     cfg = state_lib.effective_config(cfg, dataset)

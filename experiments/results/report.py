@@ -38,6 +38,7 @@ def _metric_stats(items: list, splits: tuple[str, ...], metrics_of: Callable[[An
 def summarize(table: Table, records: Records) -> dict:
     """Means and standard deviations per row, at convergence and at equal training time."""
     step_s = records.data.get("step_seconds", {}).get("rows", {})
+    step_ref = records.data.get("step_seconds", {}).get("reference")  # absent in records before the pairing
     rows_out: dict[str, Any] = {}
     for row in table.rows:
         seeds = records.current(row)
@@ -61,9 +62,9 @@ def summarize(table: Table, records: Records) -> dict:
             if row.name in step_s:
                 # Paired measurements: the row's ratio to the reference, in the reference's
                 # median seconds (the load drifts between pairs; a ratio does not).
-                ref = records.data["step_seconds"].get("reference")
                 v = step_s[row.name]
-                rows_out[row.name]["step_seconds"] = v["ratio"] * step_s[ref]["median_s"] if ref else v["median_s"]
+                rows_out[row.name]["step_seconds"] = (v["ratio"] * step_s[step_ref]["median_s"] if step_ref
+                                                      else v["median_s"])
             off = [r for r in seeds if "jumps_off" in r]
             if off:
                 rows_out[row.name]["jumps_off"] = {

@@ -165,6 +165,7 @@ def diagnose_jumps_off(table: Table, records: Records, out_dir: pathlib.Path, da
     for row in table.rows:
         if not row.trained or row.table is not None or configs.get(row.config).agent.policy is PolicyKind.LOCAL:
             continue
+        done_before = done
         for seed in range(row.seeds):
             rec = records.get(row, seed, row_fingerprint(table, row, seed, data_dir))
             if rec is None or "jumps_off" in rec:
@@ -180,7 +181,8 @@ def diagnose_jumps_off(table: Table, records: Records, out_dir: pathlib.Path, da
                 raise RuntimeError(f"{run_dir}: best checkpoint is step {best['step']}, the record's {rec['best_step']}")
             records.put(row, seed, dict(rec, jumps_off=best["splits"], updated=timestamp()))
             done += 1
-        compiled.release_compiled_programs()  # the next row is another model
+        if done > done_before:
+            compiled.release_compiled_programs()  # the next row is another model
     return done
 
 
