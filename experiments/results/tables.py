@@ -140,11 +140,11 @@ TABLES: dict[str, Table] = {
         rows=(
             Row("synth_local", "local baseline", config="synth_local", table="main", paper="SR 43 (Table 1)"),
             Row("synth_topk3", "EGP, top-K 3", config="synth_topk3", seeds=2, budget=Budget(3000, 9000), paper="SR 47"),
-            Row("synth_topk5", "EGP, top-K 5", config="synth_topk5", seeds=2, budget=Budget(3000, 9000), paper="SR 49"),
+            Row("synth_topk5", "EGP, top-K 5", config="synth_topk5", seeds=3, budget=Budget(3000, 9000), paper="SR 49"),
             Row("synth_topk10", "EGP, top-K 10", config="synth_topk10", seeds=2, budget=Budget(3000, 9000),
                 paper="SR 50"),
             Row("synth_ranker_loss", "EGP, top-K 16 with the top-K rows' ranker loss", config="synth_ranker_loss",
-                seeds=2, budget=Budget(3000, 9000)),
+                seeds=3, budget=Budget(3000, 9000)),
             Row("synth", "EGP (default: top-K 16, 2 steps, 2 channels, nDTW supervision)", config="synth",
                 table="main", paper="SR 52"),
             Row("synth_mp0_channels1", "EGP, no message passing, 1 channel", config="synth_mp0_channels1", seeds=2,
