@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import pathlib
 import sys
 
 from egp_jax import xla_setup
@@ -78,7 +79,13 @@ def _cmd_train(args):
     if args.devices is not None:
         sets.append(f"devices={args.devices}")
     cfg = config_lib.override(cfg, sets)
-    train.train(cfg, run_dir=args.run, resume=args.resume, generate_data=not args.no_generate)
+    out = train.train(cfg, run_dir=args.run, resume=args.resume, restart=args.restart,
+                      generate_data=not args.no_generate, draw_curves=False)
+    from egp_jax import viz  # the caller draws: the library's train() imports no pictures
+    from egp_jax.training import runs
+
+    viz.plot_learning_curves(pathlib.Path(out["run_dir"]) / runs.METRICS_FILE,
+                             pathlib.Path(out["run_dir"]) / runs.CURVES_FILE)
 
 
 def _cmd_eval(args):
@@ -123,6 +130,26 @@ def _cmd_viz(args):
         print(p)
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="egp", description="The Evolving Graphical Planner in JAX.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -130,9 +157,9 @@ def build_parser() -> argparse.ArgumentParser:
     data = sub.add_parser("data", help="generate or describe navigation data").add_subparsers(dest="data_command", required=True)
     p = data.add_parser("synth", help="generate the embedded procedural benchmark")
     p.add_argument("--out", required=True)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_count, default=0)
     p.add_argument("--size", default="default", help="small | default | large")
-    p.add_argument("--feature-size", type=int, default=None)
+    p.add_argument("--feature-size", type=_positive_int, default=None)
     p.add_argument("--tsv", action="store_true", help="also write features in the ResNet TSV format")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(fn=_cmd_data_synth)
@@ -164,19 +191,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connectivity", default=None, help="default: <data>/connectivity")
     p.add_argument("--dataset", default="R2R", help="R2R or R4R file prefix")
     p.add_argument("--out", required=True)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--batch-size", type=int, default=256)
-    p.add_argument("--num-hops", type=int, default=5, help="hops of the random and blind walks (default: 5, as in R2R)")
-    p.add_argument("--max-episodes", type=int, default=None, help="the split's first N episodes only (file order)")
+    p.add_argument("--seed", type=_count, default=0)
+    p.add_argument("--batch-size", type=_positive_int, default=256)
+    p.add_argument("--num-hops", type=_positive_int, default=5, help="hops of the random and blind walks (default: 5, as in R2R)")
+    p.add_argument("--max-episodes", type=_positive_int, default=None, help="the split's first N episodes only (file order)")
     p.set_defaults(fn=_cmd_agent)
 
     p = sub.add_parser("train", help="train a model")
     p.add_argument("--config", default="synth")
     p.add_argument("--data", default=None, help="override data.data_dir")
     p.add_argument("--run", default=None, help="run folder (default runs/<config name>)")
-    p.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
-    p.add_argument("--iterations", type=int, default=None)
-    p.add_argument("--devices", type=int, default=None, help="data-parallel devices (0 = all)")
+    how = p.add_mutually_exclusive_group()
+    how.add_argument("--resume", action="store_true", help="continue from the run's newest intact checkpoint")
+    how.add_argument("--restart", action="store_true",
+                     help="move the run folder's previous run aside (into restarted/<time>/) and start over")
+    p.add_argument("--iterations", type=_positive_int, default=None)
+    p.add_argument("--devices", type=_count, default=None, help="data-parallel devices (0 = all)")
     p.add_argument("--no-generate", action="store_true", help="fail instead of generating missing synth data")
     p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override any config field")
     p.set_defaults(fn=_cmd_train)
@@ -186,14 +216,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", action="append", default=None, help="repeatable; default val_seen and val_unseen")
     p.add_argument("--checkpoint", default="best", help="best | latest | a step number")
     p.add_argument("--out", default=None)
-    p.add_argument("--devices", type=int, default=None)
+    p.add_argument("--devices", type=_count, default=None)
     p.set_defaults(fn=_cmd_eval)
 
     p = sub.add_parser("teacher", help="roll out a preset's supervision targets as actions and score them")
     p.add_argument("--config", default="synth")
     p.add_argument("--data", default=None, help="override data.data_dir")
     p.add_argument("--split", action="append", default=None, help="repeatable; default the preset's evaluation splits")
-    p.add_argument("--max-episodes", type=int, default=None, help="each split's first N episodes only (file order)")
+    p.add_argument("--max-episodes", type=_positive_int, default=None, help="each split's first N episodes only (file order)")
     p.add_argument("--out", default=None, help="write the submissions and metrics here")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override any config field")
@@ -202,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("viz", help="draw how the graph evolved in a few episodes")
     p.add_argument("--run", required=True)
     p.add_argument("--split", default="val_unseen")
-    p.add_argument("--episodes", type=int, default=4)
+    p.add_argument("--episodes", type=_positive_int, default=4)
     p.add_argument("--out", default=None)
     p.set_defaults(fn=_cmd_viz)
     return parser
@@ -217,7 +247,19 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         args.fn(args)
-    except (DataError, ValueError, FileNotFoundError) as err:
-        print(f"egp {args.command}: error: {err}", file=sys.stderr)
+    except (DataError, ValueError, OSError) as err:  # bad input, a run folder's state, a full disk
+        print(f"egp {args.command}: error: {_one_line(err)}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"egp {args.command}: interrupted", file=sys.stderr)
+        return 130
     return 0
+
+
+def _one_line(err: BaseException) -> str:
+    """An exception as one line: its message's lines joined (an OSError with its file name)."""
+    if isinstance(err, OSError) and not isinstance(err, FileNotFoundError) and err.strerror:
+        text = f"{err.strerror}" + (f": {err.filename}" if err.filename else "")
+    else:
+        text = str(err) or type(err).__name__
+    return " ".join(part.strip() for part in text.splitlines() if part.strip())

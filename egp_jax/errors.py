@@ -16,6 +16,15 @@ class DataError(ValueError):
     """Malformed or inconsistent input data (a file, a split, a feature table)."""
 
 
+class RunFolderError(ValueError):
+    """A run folder that cannot be used as asked (it holds a run and neither resume nor restart
+    was asked for; no checkpoint restores; the config differs from the run's)."""
+
+
+class ConfigError(ValueError):
+    """An invalid configuration value (the message names the field)."""
+
+
 class SubmissionError(DataError):
     """A trajectory (submission) file the official evaluation would reject."""
 

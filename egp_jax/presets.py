@@ -10,7 +10,9 @@
   graphs; features default to `synthetic` 2048-d until real ResNet features are supplied.
 * `r4r`: as `r2r` with 20 decisions on the R4R files.
 * `r2r_cpu`, `r4r_cpu` (and their `_local` baselines): the synth widths on the real graphs and
-  instructions without image features, sized for the 2-core CPU (the real-data result tables).
+  instructions without image features, sized for the 2-core CPU (the real-data result tables);
+  `r2r_cpu_mp0_channels1`, `r2r_cpu_channels1`, `r2r_cpu_sup_shortest`: the paper's planning and
+  supervision ablations on them.
 * ablations of the synth preset (and of `r2r`): `synth_local` (the base agent alone),
   `synth_mp0` (no message passing), `synth_mp0_channels1`, `synth_channels1`,
   `synth_graphdim_x3` (1 channel, planning dimension x3), `synth_topk3` / `4` / `5` / `10`, `synth_sup_shortest`,
@@ -169,9 +171,21 @@ def _local(base: Config) -> dict[str, Config]:
     return {f"{base.name}_local": _ablations(base)[f"{base.name}_local"]}
 
 
+# The paper's planning and supervision rows of Table 3 on the real-data runs (the r2r_novision
+# table): no message passing on one channel, message passing on one channel, shortest-path
+# supervision.
+R2R_CPU_ABLATIONS = ("mp0_channels1", "channels1", "sup_shortest")
+
+
+def _some(base: Config, kinds: tuple[str, ...]) -> dict[str, Config]:
+    every = _ablations(base)
+    return {f"{base.name}_{k}": every[f"{base.name}_{k}"] for k in kinds}
+
+
 PRESETS: dict[str, Config] = {
     "tiny": TINY, "synth": SYNTH, "r2r": R2R, "r4r": R4R, "r2r_cpu": R2R_CPU, "r4r_cpu": R4R_CPU,
-    **_ablations(SYNTH), **_ablations(R2R), **_local(R2R_CPU), **_local(R4R_CPU), **_local(TINY),
+    **_ablations(SYNTH), **_ablations(R2R), **_local(R2R_CPU), **_some(R2R_CPU, R2R_CPU_ABLATIONS),
+    **_local(R4R_CPU), **_local(TINY),
 }
 
 

@@ -226,7 +226,8 @@ def _events(run_dir):
 def _comparable(events):
     """The logged numbers that must not depend on interruptions (not times or throughput)."""
     keep = ("loss", "grad_norm", "target_accuracy", "eval")
-    return [(e["event"], e["step"], {k: e[k] for k in keep if k in e}) for e in events if e["event"] != "compile"]
+    return [(e["event"], e["step"], {k: e[k] for k in keep if k in e}) for e in events
+            if e["event"] not in ("compile", "start")]
 
 
 def test_resume_reaches_the_uninterrupted_parameters(full_run, data_dir, tmp_path):
@@ -282,7 +283,7 @@ def test_existing_run_needs_resume(full_run, data_dir):
 
 
 def test_an_unknown_selection_metric_is_refused_before_anything_is_written(data_dir, tmp_path):
-    with pytest.raises(ValueError, match="select_metric='nope' is not one of spl, ndtw"):
+    with pytest.raises(ValueError, match="select_metric must be one of spl, ndtw.*got 'nope'"):
         train.train(tiny_config(data_dir, select_metric="nope"), run_dir=tmp_path / "run", progress=False)
     assert not (tmp_path / "run").exists()
 

@@ -5,6 +5,10 @@ This is the only module that imports orbax. A run folder holds two managers:
 * `checkpoints/`       the latest train states, `max_to_keep` of them;
 * `checkpoints_best/`  the best one by the validation score (one kept).
 
+Retention is this module's, not orbax's: an older step is deleted only after the newer one's
+integrity record is written, so a kill at any instant leaves at least one intact step of each
+store that had one (the old best stays until the new best is whole).
+
 Saves are synchronous (`StandardSave`) and restores always go against an abstract target built
 from a live pytree (`StandardRestore(jax.tree.map(to_shape_dtype_struct, target))`), so the
 restored pytree has the target's types (dataclasses, optax NamedTuples, typed PRNG keys) and
@@ -13,9 +17,9 @@ shardings, never orbax's dicts and lists.
 After orbax has committed a step, `egp_integrity.json` is written into the step folder: every
 file's size and SHA-256, and free-form `info` (the score, the wall time). A step whose record is
 missing (the process died during the save), whose files are missing, truncated or altered, or
-that orbax cannot read, is reported with a `CheckpointWarning` naming its folder and skipped:
-`restore_newest` falls back to the previous good step and never loads a damaged one. Not
-jittable.
+that orbax cannot read (a changed array shape, another library version), is reported with a
+`CheckpointWarning` naming its folder and skipped: `restore_newest` falls back to the previous
+good step, never loads a damaged one, and can list each skipped step and why. Not jittable.
 """
 from __future__ import annotations
 
@@ -27,6 +31,8 @@ from typing import Any, NamedTuple
 
 import jax
 import orbax.checkpoint as ocp
+
+from egp_jax import fileio
 
 INTEGRITY_FILE = "egp_integrity.json"
 LATEST_DIR = "checkpoints"
@@ -68,9 +74,7 @@ def write_integrity(step_dir: pathlib.Path, info: dict) -> None:
         "files": {str(p.relative_to(step_dir)): {"size": p.stat().st_size, "sha256": _sha256(p)} for p in _files(step_dir)},
         "info": info,
     }
-    tmp = step_dir / (INTEGRITY_FILE + ".tmp")
-    tmp.write_text(json.dumps(record, indent=1, sort_keys=True))
-    tmp.replace(step_dir / INTEGRITY_FILE)  # atomic: a record is either whole or absent
+    fileio.atomic_write_text(step_dir / INTEGRITY_FILE, json.dumps(record, indent=1, sort_keys=True))
 
 
 def verify(step_dir: pathlib.Path) -> tuple[str | None, dict]:
@@ -105,22 +109,24 @@ def verify(step_dir: pathlib.Path) -> tuple[str | None, dict]:
 
 
 class CheckpointStore:
-    """One orbax `CheckpointManager` (synchronous saves) plus integrity records.
+    """One orbax `CheckpointManager` (synchronous saves) plus integrity records and retention.
 
     Args:
       directory: the manager's folder (created).
-      max_to_keep: steps kept; older ones are deleted by orbax.
+      max_to_keep: intact steps kept; after a save (its integrity record written) older steps
+        beyond the newest `max_to_keep` intact ones are deleted, damaged older ones too.
     """
 
     def __init__(self, directory: str | pathlib.Path, max_to_keep: int):
         if max_to_keep < 1:
             raise ValueError(f"max_to_keep must be >= 1, got {max_to_keep}")
         self.directory = pathlib.Path(directory).absolute()
+        self.max_to_keep = max_to_keep
+        # orbax keeps every step: it would delete the old one before our integrity record of
+        # the new one exists (`_prune` deletes afterwards).
         self._manager = ocp.CheckpointManager(
             self.directory,
-            options=ocp.CheckpointManagerOptions(
-                max_to_keep=max_to_keep, enable_async_checkpointing=False, create=True
-            ),
+            options=ocp.CheckpointManagerOptions(max_to_keep=None, enable_async_checkpointing=False, create=True),
         )
 
     def step_dir(self, step: int) -> pathlib.Path:
@@ -132,7 +138,8 @@ class CheckpointStore:
         return sorted(self._manager.all_steps())
 
     def save(self, step: int, tree: Any, info: dict | None = None) -> pathlib.Path:
-        """Saves `tree` as `step` and records its integrity; returns the step folder.
+        """Saves `tree` as `step`, records its integrity, then applies the retention; returns
+        the step folder.
 
         A damaged step folder already at `step` (left by a killed run) is replaced, with a
         warning; an intact one is kept as it is.
@@ -141,13 +148,33 @@ class CheckpointStore:
         if step in self.steps():
             problem, _ = verify(self.step_dir(step))
             if problem is None:
+                self._prune(step)
                 return self.step_dir(step)
             warnings.warn(f"{self.step_dir(step)}: replacing a damaged checkpoint ({problem})", CheckpointWarning, stacklevel=2)
             self._manager.delete(step)
         self._manager.save(step, args=ocp.args.StandardSave(tree), force=True)
         self._manager.wait_until_finished()
+        fileio.fault_point(f"save:{self.directory.name}")
         write_integrity(self.step_dir(step), dict(info or {}))
+        self._prune(step)
         return self.step_dir(step)
+
+    def _prune(self, newest: int) -> None:
+        """Deletes the steps before `newest` that the retention does not keep: every one but
+        the newest `max_to_keep - 1` intact ones. `newest` itself is intact (just recorded)."""
+        older = [s for s in self.steps() if s < newest]
+        intact = [s for s in reversed(older) if verify(self.step_dir(s))[0] is None]
+        keep = set(intact[: self.max_to_keep - 1])
+        for s in older:
+            if s not in keep:
+                self._manager.delete(s)
+
+    def drop_after(self, step: int) -> list[int]:
+        """Deletes the steps after `step` (a resumed run's lost part, which it replays); returns them."""
+        dropped = [s for s in self.steps() if s > step]
+        for s in dropped:
+            self._manager.delete(s)
+        return dropped
 
     def restore(self, step: int, target: Any) -> Restored:
         """Restores `step` against `target`'s structure, types and shardings.
@@ -162,17 +189,21 @@ class CheckpointStore:
         try:
             tree = self._manager.restore(int(step), args=ocp.args.StandardRestore(abstract_target(target)))
         except Exception as err:  # orbax/tensorstore raise many types; all mean "unreadable"
-            raise ValueError(f"{step_dir}: orbax cannot restore this checkpoint: {err}") from err
+            first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise ValueError(f"{step_dir}: orbax cannot restore this checkpoint: {first_line}") from err
         return Restored(tree, int(step), info)
 
-    def restore_newest(self, target: Any) -> Restored | None:
+    def restore_newest(self, target: Any, problems: list[str] | None = None) -> Restored | None:
         """The newest intact step restored against `target`; damaged ones are warned about
-        (`CheckpointWarning` naming the folder) and skipped. None when no step is intact."""
+        (`CheckpointWarning` naming the folder) and skipped, and each is appended to `problems`
+        ("step S: why") when given. None when no step is intact."""
         for step in reversed(self.steps()):
             try:
                 return self.restore(step, target)
             except ValueError as err:
                 warnings.warn(f"skipping checkpoint: {err}", CheckpointWarning, stacklevel=2)
+                if problems is not None:
+                    problems.append(f"step {step}: {err}")
         return None
 
     def close(self) -> None:
@@ -198,7 +229,18 @@ class RunCheckpoints:
         self.close()
 
 
+def checkpoint_steps(run_dir: str | pathlib.Path) -> dict[str, list[int]]:
+    """The step folders (intact or not) of each store of a run folder, `{folder: steps}` for
+    the stores that hold any (not jittable; does not open orbax)."""
+    out = {}
+    for name in (LATEST_DIR, BEST_DIR):
+        d = pathlib.Path(run_dir) / name
+        steps = sorted(int(p.name) for p in d.iterdir() if p.is_dir() and p.name.isdigit()) if d.is_dir() else []
+        if steps:
+            out[name] = steps
+    return out
+
+
 def has_checkpoints(run_dir: str | pathlib.Path) -> bool:
-    """Whether a run folder holds any step folder (not jittable; does not open orbax)."""
-    d = pathlib.Path(run_dir) / LATEST_DIR
-    return d.is_dir() and any(p.is_dir() and p.name.isdigit() for p in d.iterdir())
+    """Whether either store of a run folder holds any step folder (not jittable)."""
+    return bool(checkpoint_steps(run_dir))

@@ -3,12 +3,15 @@
 A run folder holds
 
 * `config.json`: the effective `Config` (`read_run_config`);
-* `metrics.jsonl`: one JSON object per event (`read_events`): `compile`, `train` (the mean
+* `metrics.jsonl`: one JSON object per event (`read_events`): `start` (each time training
+  starts or resumes: the step and `egp_jax.provenance`: commit, libraries, CPU), `compile`, `train` (the mean
   step metrics of a log window, with `s_per_step` measured without compilation, evaluation and
   checkpointing) and `eval` (whole-split summaries, keyed by split);
 * the orbax checkpoints (`egp_jax.training.checkpoint`: `checkpoints/`, the latest
   `max_checkpoints`; `checkpoints_best/`, the best by the validation `select_metric`, SPL
-  unless set), `learning_curves.png`, and `eval/` with submission and metrics files.
+  unless set), `learning_curves.png`, and `eval/` with submission and metrics files;
+* `metrics.bad.jsonl` (only after a torn write): log lines that were not events, kept aside;
+* `restarted/<time>/` (only after `train --restart`): each earlier run, moved aside whole.
 
 `load_run` restores a run for evaluation and pictures. Nothing here is jittable.
 """
@@ -34,6 +37,18 @@ from egp_jax.training.state import TrainState, fresh_train_state, make_agent
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
 CURVES_FILE = "learning_curves.png"
+BAD_LINES_FILE = "metrics.bad.jsonl"  # log lines that were not events (torn writes), kept aside
+RESTARTED_DIR = "restarted"  # `train --restart` moves the previous run here, one folder per restart
+
+
+def run_files(run_dir: str | pathlib.Path) -> list[str]:
+    """What of a run a folder holds (config, log, checkpoint stores with steps), by name; empty
+    for a folder that holds no run (or does not exist)."""
+    run_dir = pathlib.Path(run_dir)
+    found = [name for name in (CONFIG_FILE, METRICS_FILE) if (run_dir / name).is_file()]
+    found += [f"{name}/ (steps {', '.join(map(str, steps))})"
+              for name, steps in checkpoint_lib.checkpoint_steps(run_dir).items()]
+    return found
 
 
 def read_run_config(run_dir: str | pathlib.Path) -> Config:
@@ -51,22 +66,43 @@ def read_run_config(run_dir: str | pathlib.Path) -> Config:
         raise ValueError(f"{path}: {err}") from err
 
 
-def read_events(path: str | pathlib.Path) -> list[dict]:
-    """The events of a `metrics.jsonl` file (a run folder or the file itself), in order.
+class MetricsLogWarning(UserWarning):
+    """A line of a run's `metrics.jsonl` is not a JSON event (a torn write); it is skipped."""
 
-    A line cut by a kill ends the log: what follows it was never written completely.
-    """
+
+def scan_events(path: str | pathlib.Path) -> tuple[list[dict], list[tuple[int, str]]]:
+    """The events of a `metrics.jsonl` file (a run folder or the file itself), in order, and
+    the lines that are not JSON events, as (1-based line number, text). Nothing is dropped
+    silently: the caller reports the bad lines (`read_events` warns; a resume keeps them aside
+    in `metrics.bad.jsonl`)."""
     path = pathlib.Path(path)
     if path.is_dir():
         path = path / METRICS_FILE
     if not path.is_file():
-        return []
-    events = []
-    for line in path.read_text().splitlines():
+        return [], []
+    events, bad = [], []
+    for number, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+        if not line.strip():
+            continue
         try:
-            events.append(json.loads(line))
+            event = json.loads(line)
         except json.JSONDecodeError:
-            break
+            event = None
+        if isinstance(event, dict) and isinstance(event.get("step"), int) and "event" in event:
+            events.append(event)
+        else:
+            bad.append((number, line))
+    return events, bad
+
+
+def read_events(path: str | pathlib.Path) -> list[dict]:
+    """The events of a `metrics.jsonl` file (a run folder or the file itself), in order; a line
+    that is not an event (a write torn by a kill or a full disk) is skipped with a
+    `MetricsLogWarning` naming the file and the line."""
+    events, bad = scan_events(path)
+    for number, line in bad:
+        warnings.warn(f"{path}: line {number} is not a metrics event, skipped: {line[:80]!r}", MetricsLogWarning,
+                      stacklevel=2)
     return events
 
 
@@ -105,13 +141,16 @@ class LoadedRun(NamedTuple):
 
 def load_run(
     run_dir: str | pathlib.Path, splits: list[str], checkpoint: str | int = "best", devices: int | None = None,
+    fallback_to_latest: bool = True,
 ) -> LoadedRun:
     """Reads a run folder's config, loads `splits` and restores a checkpoint (not jittable).
 
     Args:
-      checkpoint: "best" (falls back to the latest, with a warning, when the run has none),
-        "latest", or a step number.
+      checkpoint: "best" (falls back to the latest, with a warning, when the run has none and
+        `fallback_to_latest`), "latest", or a step number.
       devices: data-parallel devices; None takes the run's config.
+      fallback_to_latest: off, a run without an intact best checkpoint is an error (what a
+        result record needs: the step it calls "best" must be the best).
 
     Raises:
       FileNotFoundError: not a run folder. ValueError: no intact checkpoint of that kind.
@@ -134,6 +173,8 @@ def load_run(
         restored = None
         if checkpoint == "best":
             restored = ckpts.best.restore_newest(target)
+            if restored is None and not fallback_to_latest:
+                raise ValueError(f"{run_dir}: no intact best checkpoint")
             if restored is None:
                 warnings.warn(f"{run_dir}: no intact best checkpoint; using the latest", checkpoint_lib.CheckpointWarning)
         if restored is None and checkpoint in ("best", "latest"):

@@ -4,9 +4,16 @@
 step, and at its intervals logs the step metrics, evaluates the validation splits (greedy, whole
 splits unless `data.max_eval_episodes`) and saves checkpoints, the latest and the best by the
 score split's `select_metric` (SPL unless the config says otherwise). A run folder (default
-`runs/<config name>`; files in `egp_jax.training.runs`) never loses what it has: a run is
-resumed from its newest intact checkpoint and replays exactly the steps an uninterrupted run
-takes.
+`runs/<config name>`; files in `egp_jax.training.runs`) never loses what it has:
+
+* a folder that holds a run is trained only with `resume` (continue it) or `restart` (move the
+  old run aside into `restarted/<time>/` inside the folder, deleting nothing, and start over);
+* a run is resumed from its newest intact checkpoint and replays exactly the steps an
+  uninterrupted run takes; when it has checkpoints and none restores, `resume` raises
+  `RunFolderError` naming each step and why, and changes nothing;
+* config.json and the cut-back log are written atomically, the log is fsynced before every
+  checkpoint, and a log line that is not an event is kept aside (`metrics.bad.jsonl`), never
+  silently dropped.
 """
 from __future__ import annotations
 
@@ -16,6 +23,7 @@ import math
 import pathlib
 import sys
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -23,14 +31,26 @@ import numpy as np
 import tqdm
 
 from egp_jax import config as config_lib
+from egp_jax import fileio, provenance
 from egp_jax.config import Config
 from egp_jax.env.dataset import Dataset, load_dataset
 from egp_jax.env.episodes import EpisodeSet
-from egp_jax.errors import DataError
+from egp_jax.errors import DataError, RunFolderError
 from egp_jax.evaluation import evaluate
 from egp_jax.training import checkpoint as checkpoint_lib
 from egp_jax.training import parallel
-from egp_jax.training.runs import CONFIG_FILE, CURVES_FILE, METRICS_FILE, eval_key, read_events, read_run_config
+from egp_jax.training.runs import (
+    BAD_LINES_FILE,
+    CONFIG_FILE,
+    CURVES_FILE,
+    METRICS_FILE,
+    RESTARTED_DIR,
+    eval_key,
+    read_events,
+    read_run_config,
+    run_files,
+    scan_events,
+)
 from egp_jax.training.state import (
     StepMetrics,
     TrainState,
@@ -42,8 +62,7 @@ from egp_jax.training.state import (
 )
 
 BEST_SPLIT = "val_unseen"  # the best checkpoint is chosen on this split when it is evaluated
-# The valid `Config.select_metric`s (summary keys) and their printed names.
-SELECT_METRICS = {"spl": "SPL", "ndtw": "nDTW", "sdtw": "SDTW", "cls": "CLS", "success_rate": "SR"}
+SELECT_METRICS = config_lib.SELECT_METRICS  # the valid `Config.select_metric`s and their printed names
 # Fields that may change when a run is resumed: the schedule, the hardware and how the rollout
 # is computed (each choice gives the same outputs and gradients, tested), not the model, the
 # data or the optimisation, which would make the resumed run a different run.
@@ -159,6 +178,8 @@ def train(
     resume: bool = False,
     generate_data: bool = True,
     progress: bool = True,
+    restart: bool = False,
+    draw_curves: bool = True,
 ) -> dict:
     """Trains `cfg` into a run folder and evaluates it (not jittable); see the module docstring.
 
@@ -166,7 +187,9 @@ def train(
       cfg: the run's config (a preset with overrides).
       run_dir: default `runs/<cfg.name>`.
       resume: continue from the folder's newest intact checkpoint (damaged ones are warned
-        about and skipped); without a checkpoint, start afresh.
+        about and skipped); a folder without any checkpoint starts at step 0.
+      restart: move the folder's run (config, log, checkpoints, evaluations) aside into
+        `restarted/<UTC time>/` inside it, then start afresh.
       generate_data: generate a missing synth data folder (`synth_size_of`).
       progress: show a progress bar: loss and episodes/s of the last log window, and SR and
         SPL (%) of the latest evaluation on the split that picks the best checkpoint.
@@ -178,33 +201,50 @@ def train(
       "steps_run", "files" (the final evaluation's files), "train_state" (the final one)}`.
 
     Raises:
-      ValueError: the folder already holds checkpoints and `resume` is off; a resumed run whose
-        config differs in a field outside `RESUMABLE_CHANGES`; a batch size that does not split
-        over the devices; an unknown `select_metric`.
+      RunFolderError: the folder holds a run and neither `resume` nor `restart` is on; `resume`
+        finds checkpoints and none restores (each step named with its problem; nothing is
+        changed); a resumed run whose config differs in a field outside `RESUMABLE_CHANGES`.
+      ValueError: an invalid config (`Config.validate`); a batch size that does not split over
+        the devices.
       DataError: see `prepare_dataset`.
     """
-    if cfg.select_metric not in SELECT_METRICS:
-        raise ValueError(f"select_metric={cfg.select_metric!r} is not one of {', '.join(SELECT_METRICS)}")
+    cfg.validate()
     run_dir = pathlib.Path(run_dir if run_dir is not None else pathlib.Path("runs") / cfg.name)
-    cfg, dataset = _open_run(cfg, run_dir, resume, generate_data, progress)
+    if resume and restart:
+        raise ValueError("resume and restart exclude each other")
+    cfg, dataset = _open_run(cfg, run_dir, resume, restart, generate_data, progress)
     mesh = parallel.make_mesh(cfg.devices)
     parallel.check_batch_size(cfg.batch_size, mesh)
     parallel.check_batch_size(cfg.eval_batch_size, mesh, "eval_batch_size")
+    if restart:
+        moved = move_run_aside(run_dir)
+        if moved is not None:
+            print(f"{run_dir}: the previous run was moved to {moved}", file=sys.stderr)
+    train_state, start, best = _restore(cfg, dataset, run_dir, mesh, resume)
+    # Nothing was written so far: the folder is changed only once the run can go on.
+    run_dir.mkdir(parents=True, exist_ok=True)
+    fileio.atomic_write_text(run_dir / CONFIG_FILE, config_lib.to_json(cfg))
+    _cut_log(run_dir, start)
     ckpts = checkpoint_lib.RunCheckpoints(run_dir, cfg.max_checkpoints)
-    train_state, start, best = _restore_or_init(cfg, dataset, run_dir, ckpts, mesh, resume)
+    if start > 0:
+        ckpts.best.drop_after(start)  # the lost part of the run's best, which the replay recomputes
     hooks = _Hooks(cfg, dataset, run_dir, ckpts, mesh, make_agent(cfg), best, start, progress)
+    hooks.log({"event": "start", "step": start, "resumed": bool(resume and start > 0), **provenance.provenance()})
     try:
         train_state = _step_loop(cfg, dataset, mesh, train_state, start, hooks)
     finally:
         hooks.close()
-    return _finish(cfg, dataset, run_dir, mesh, train_state, start, hooks)
+    return _finish(cfg, dataset, run_dir, mesh, train_state, start, hooks, draw_curves)
 
 
-def _open_run(cfg: Config, run_dir: pathlib.Path, resume: bool, generate_data: bool,
+def _open_run(cfg: Config, run_dir: pathlib.Path, resume: bool, restart: bool, generate_data: bool,
               progress: bool) -> tuple[Config, Dataset]:
-    """Checks the run folder against `cfg`, loads the data and writes the effective config."""
-    if checkpoint_lib.has_checkpoints(run_dir) and not resume:
-        raise ValueError(f"{run_dir} already holds checkpoints: pass --resume to continue it, or choose another --run")
+    """Checks the run folder against `cfg` and loads the data; writes nothing."""
+    found = run_files(run_dir)
+    if found and not (resume or restart):
+        raise RunFolderError(
+            f"{run_dir} already holds a run ({', '.join(found)}): pass --resume to continue it, --restart to move "
+            "it aside and start over, or choose another --run")
     dataset = prepare_dataset(cfg, generate_data=generate_data, progress=progress)
     cfg = effective_config(cfg, dataset)
     config_path = run_dir / CONFIG_FILE
@@ -212,35 +252,86 @@ def _open_run(cfg: Config, run_dir: pathlib.Path, resume: bool, generate_data: b
         changed = [k for k in config_differences(read_run_config(run_dir), cfg)
                    if not any(k == f or k.startswith(f + ".") for f in RESUMABLE_CHANGES)]
         if changed:
-            raise ValueError(f"{config_path}: cannot resume with a different config; changed fields: {changed}")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    config_path.write_text(config_lib.to_json(cfg))
+            raise RunFolderError(f"{config_path}: cannot resume with a different config; changed fields: {changed}")
     return cfg, dataset
 
 
-def _restore_or_init(cfg: Config, dataset: Dataset, run_dir: pathlib.Path, ckpts: checkpoint_lib.RunCheckpoints,
-                     mesh: jax.sharding.Mesh, resume: bool) -> tuple[TrainState, int, dict]:
+def move_run_aside(run_dir: pathlib.Path) -> pathlib.Path | None:
+    """Moves every file of a run folder but earlier restarts into `restarted/<UTC time>/` inside
+    it (nothing is deleted); returns that folder, or None when there was nothing to move."""
+    entries = [p for p in run_dir.iterdir() if p.name != RESTARTED_DIR] if run_dir.is_dir() else []
+    if not entries:
+        return None
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    target = run_dir / RESTARTED_DIR / stamp
+    n = 1
+    while target.exists():
+        n += 1
+        target = run_dir / RESTARTED_DIR / f"{stamp}-{n}"
+    target.mkdir(parents=True)
+    for p in entries:
+        p.rename(target / p.name)
+    return target
+
+
+def _restore(cfg: Config, dataset: Dataset, run_dir: pathlib.Path, mesh: jax.sharding.Mesh,
+             resume: bool) -> tuple[TrainState, int, dict]:
     """The train state to start from (the newest intact checkpoint when resuming), its step and
-    the best evaluation so far; the metrics log is cut back to that step (events after it belong
-    to the lost part of the run, which is replayed)."""
+    the best evaluation so far. Reads only.
+
+    Raises:
+      RunFolderError: resuming, the folder holds checkpoints and none of the latest restores.
+    """
     train_state = fresh_train_state(cfg, dataset, mesh)
     best = {"step": None, "score": -math.inf, "split": _best_score_split(cfg)}
-    start = 0
-    if resume:
-        restored = ckpts.latest.restore_newest(train_state)
+    if not resume:
+        return train_state, 0, best
+    found = checkpoint_lib.checkpoint_steps(run_dir)
+    if not found:
+        return train_state, 0, best  # nothing saved yet: the run starts (again) at step 0
+    ckpts = checkpoint_lib.RunCheckpoints(run_dir, cfg.max_checkpoints)
+    try:
+        problems: list[str] = []
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", checkpoint_lib.CheckpointWarning)  # reported below, all at once
+            restored = ckpts.latest.restore_newest(train_state, problems)
         if restored is None:
-            print(f"{run_dir}: no intact checkpoint to resume from; starting at step 0", file=sys.stderr)
-        else:
-            train_state, start = restored.tree, restored.step
+            if checkpoint_lib.LATEST_DIR not in found:
+                problems.append(f"{checkpoint_lib.LATEST_DIR}/ holds no step (only {checkpoint_lib.BEST_DIR}/ does)")
+            raise RunFolderError(
+                f"{run_dir}: cannot resume: no checkpoint restores ({'; '.join(problems)}). Nothing was changed; "
+                f"--restart moves this run aside into {run_dir / RESTARTED_DIR} and starts over")
         for step in reversed(ckpts.best.steps()):
             problem, info = checkpoint_lib.verify(ckpts.best.step_dir(step))
-            if problem is None and step <= start:
+            if problem is None and step <= restored.step:
                 best = {"step": step, "score": float(info["score"]), "split": best["split"]}
                 break
+    finally:
+        ckpts.close()
+    for problem in problems:
+        print(f"{run_dir}: skipping a checkpoint that does not restore: {problem}", file=sys.stderr)
+    return restored.tree, restored.step, best
+
+
+def _cut_log(run_dir: pathlib.Path, start: int) -> None:
+    """Cuts `metrics.jsonl` back to the events at or before `start` (what follows belongs to the
+    lost part of the run, which is replayed), atomically; lines that are not events are
+    appended to `metrics.bad.jsonl` with their line numbers and reported."""
     events_path = run_dir / METRICS_FILE
-    kept = [e for e in read_events(events_path) if e["step"] <= start]
-    events_path.write_text("".join(json.dumps(e, sort_keys=True) + "\n" for e in kept))
-    return train_state, start, best
+    events, bad = scan_events(events_path)
+    if bad:
+        with open(run_dir / BAD_LINES_FILE, "a", encoding="utf-8") as f:
+            for number, line in bad:
+                f.write(json.dumps({"file": METRICS_FILE, "line": number, "text": line, "found": provenance.timestamp()})
+                        + "\n")
+        print(f"{events_path}: {len(bad)} line(s) that are not events (torn writes; lines "
+              f"{', '.join(str(n) for n, _ in bad)}) kept aside in {run_dir / BAD_LINES_FILE}", file=sys.stderr)
+    kept = [e for e in events if e["step"] <= start]
+    if kept == events and not bad and events_path.is_file():
+        return
+    if not kept and not events_path.is_file():
+        return
+    fileio.atomic_write_text(events_path, "".join(json.dumps(e, sort_keys=True) + "\n" for e in kept))
 
 
 def _step_loop(cfg: Config, dataset: Dataset, mesh: jax.sharding.Mesh, train_state: TrainState, start: int,
@@ -276,8 +367,7 @@ class _Hooks:
         self.last_results: dict[str, evaluate.SplitResult] | None = None
 
     def log(self, event: dict) -> None:
-        with self.events_path.open("a") as f:
-            f.write(json.dumps(event, sort_keys=True) + "\n")
+        fileio.append_line(self.events_path, json.dumps(event, sort_keys=True))
 
     def after_step(self, done: int, train_state: TrainState, metrics: StepMetrics) -> None:
         cfg, window = self.cfg, self.window
@@ -295,6 +385,7 @@ class _Hooks:
             self.evaluate(done, train_state)
         if done % cfg.checkpoint_every == 0 or last:
             since = time.perf_counter()
+            fileio.fsync_path(self.events_path)  # the log up to `done` is durable before the checkpoint
             self.ckpts.latest.save(done, train_state, {"time": time.time()})
             self.window.exclude(since)
 
@@ -318,6 +409,7 @@ class _Hooks:
         self.bar.set_postfix(self.postfix)
         metric = self.cfg.select_metric
         if s[metric] > self.best["score"]:
+            fileio.fsync_path(self.events_path)
             self.ckpts.best.save(done, train_state, {"score": s[metric], "metric": metric, "split": split,
                                                      "time": time.time()})
             self.best = {"step": done, "score": s[metric], "split": split}
@@ -329,7 +421,7 @@ class _Hooks:
 
 
 def _finish(cfg: Config, dataset: Dataset, run_dir: pathlib.Path, mesh: jax.sharding.Mesh, train_state: TrainState,
-            start: int, hooks: _Hooks) -> dict:
+            start: int, hooks: _Hooks, draw_curves: bool) -> dict:
     """The final evaluation's files, the random reference, the learning curves and the summary."""
     train_seconds = time.perf_counter() - hooks.t0
     last_results = hooks.last_results
@@ -337,9 +429,10 @@ def _finish(cfg: Config, dataset: Dataset, run_dir: pathlib.Path, mesh: jax.shar
         last_results = _evaluate(hooks.agent, cfg, train_state, dataset, mesh, hooks.key)
     files = {split: evaluate.write_result(result, run_dir / "eval", "final") for split, result in last_results.items()}
     reference = _reference_results(cfg, dataset, hooks.key)
-    from egp_jax import viz  # matplotlib is imported only to draw
+    if draw_curves:
+        from egp_jax import viz  # matplotlib is imported only to draw
 
-    viz.plot_learning_curves(hooks.events_path, run_dir / CURVES_FILE)
+        viz.plot_learning_curves(hooks.events_path, run_dir / CURVES_FILE)
     final = {split: r.summary for split, r in last_results.items()}
     table = {**final, **{f"random:{k}": v for k, v in reference.items()}}
     best = hooks.best

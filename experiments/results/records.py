@@ -1,17 +1,15 @@
 """What makes a seed's run that run (configs and fingerprints) and the records of finished seeds."""
 from __future__ import annotations
 
-import datetime
 import fcntl
 import hashlib
 import json
 import math
-import os
 import pathlib
-import platform
 from typing import Any
 
 from egp_jax import config as config_lib
+from egp_jax import fileio, provenance
 from egp_jax import presets as configs
 from egp_jax.config import Config
 from experiments.results.tables import Row, Table
@@ -66,20 +64,8 @@ def select_metric(table: Table) -> str:
     return found.pop() if found else "spl"
 
 
-def machine() -> dict[str, Any]:
-    cpu = "unknown"
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()}
-
-
-def timestamp() -> str:
-    return datetime.datetime.now().astimezone().isoformat(timespec="seconds")
+machine = provenance.machine
+timestamp = provenance.timestamp
 
 
 def _finite(tree: Any) -> Any:
@@ -171,7 +157,5 @@ class Records:
             text = json.dumps(_finite(self.data), indent=1, sort_keys=True, allow_nan=False) + "\n"
             for path in self.paths:
                 path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(".json.tmp")
-                tmp.write_text(text)
-                tmp.replace(path)
+                fileio.atomic_write_text(path, text)
 

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from egp_jax import compiled
+from egp_jax import compiled, provenance
 from egp_jax import config as config_lib
 from egp_jax import presets as configs
 from egp_jax.agent.networks import PolicyKind
@@ -117,7 +117,8 @@ def evaluate_best(run_dir: pathlib.Path, splits: tuple[str, ...], progress: bool
     statistics and success of episodes with and without a graph jump. `rollout_overrides`
     changes the rollout at test time (a diagnostic: e.g. `{"max_jump_hops": 1}`); `tag` names
     its result files."""
-    run = runs.load_run(run_dir, list(splits), checkpoint="best")
+    # A record's "best" must be the best: no silent fall back to the latest checkpoint.
+    run = runs.load_run(run_dir, list(splits), checkpoint="best", fallback_to_latest=False)
     cfg = run.config
     rollout_cfg = dataclasses.replace(cfg.rollout, **(rollout_overrides or {}))
     fn = evaluate.model_rollout_fn(run.agent, rollout_cfg, run.train_state.params,
@@ -149,7 +150,23 @@ def run_trained_seed(table: Table, row: Row, seed: int, out_dir: pathlib.Path, d
         "best_step": best["step"], "train_seconds": curve[-1]["train_s"] if curve else None,
         "compile_seconds": compile_s, "wall_seconds_this_call": time.time() - wall,
         "eval": best["splits"], "curve": curve, "finished": timestamp(), "machine": machine(),
+        "provenance": record_provenance(events),
     }
+
+
+def record_provenance(events: list[dict] | None = None) -> dict:
+    """The provenance of a record made now (`egp_jax.provenance`: this process's commit, dirty
+    flag, libraries, CPU and time) and, for a trained seed, every training start of its run
+    (`start` events: step, commit, dirty, CPU), since a seed resumed across sessions may span
+    commits and machines; `commits` lists the distinct ones."""
+    out = provenance.provenance()
+    if events is not None:
+        starts = [{"step": e["step"], "commit": e.get("commit", provenance.UNKNOWN), "dirty": e.get("dirty"),
+                   "cpu": e.get("machine", {}).get("cpu", provenance.UNKNOWN), "time": e.get("time")}
+                  for e in events if e.get("event") == "start"]
+        out["training_starts"] = starts
+        out["commits"] = sorted({s["commit"] for s in starts}) or [provenance.UNKNOWN]
+    return out
 
 
 JUMPS_OFF = {"max_jump_hops": 1}  # the diagnostic: the trained EGP agent, its jumps disabled at test time
@@ -179,7 +196,8 @@ def diagnose_jumps_off(table: Table, records: Records, out_dir: pathlib.Path, da
             best = evaluate_best(run_dir, table.splits, progress, rollout_overrides=JUMPS_OFF, tag="_jumps_off")
             if best["step"] != rec["best_step"]:
                 raise RuntimeError(f"{run_dir}: best checkpoint is step {best['step']}, the record's {rec['best_step']}")
-            records.put(row, seed, dict(rec, jumps_off=best["splits"], updated=timestamp()))
+            records.put(row, seed, dict(rec, jumps_off=best["splits"], updated=timestamp(),
+                                        jumps_off_provenance=record_provenance()))
             done += 1
         if done > done_before:
             compiled.release_compiled_programs()  # the next row is another model
@@ -203,7 +221,7 @@ def run_reference_seed(table: Table, row: Row, seed: int, data_dir: str | None) 
             key=jax.random.fold_in(jax.random.key(seed), 1), max_episodes=cfg.data.max_eval_episodes, progress=False)
         out[split] = {"metrics": _metrics_of(result.summary), "num_episodes": int(result.summary["num_episodes"])}
     return {"row": row.name, "seed": seed, "reference": row.reference, "fingerprint": f"reference-{row.reference}",
-            "eval": out, "finished": timestamp(), "machine": machine()}
+            "eval": out, "finished": timestamp(), "machine": machine(), "provenance": record_provenance()}
 
 
 
@@ -283,5 +301,5 @@ def measure_step_times(rows: list[tuple[Table, Row, pathlib.Path]], data_dir: st
         "rows": {name: {"median_s": float(np.median(times[name])), "min_s": float(np.min(times[name])),
                         "max_s": float(np.max(times[name])), "ratio": ratios[name]} for name in names},
         "reference": ref_name, "steps_per_round": steps, "rounds": rounds, "measured": timestamp(),
-        "machine": machine(), "load_average": list(os.getloadavg()),
+        "machine": machine(), "load_average": list(os.getloadavg()), "provenance": record_provenance(),
     }

@@ -84,8 +84,16 @@ TABLES: dict[str, Table] = {
         title="EGP against the local baseline on real R2R without image features",
         rows=(
             Row("random", "random agent", reference="random"),
-            Row("r2r_cpu_local", "local baseline (r2r_cpu_local)", config="r2r_cpu_local", budget=Budget(4000, 16000)),
-            Row("r2r_cpu", "EGP (r2r_cpu)", config="r2r_cpu", budget=Budget(4000, 12000)),
+            Row("r2r_cpu_local", "local baseline (r2r_cpu_local)", config="r2r_cpu_local", budget=Budget(4000, 16000),
+                paper="SR 43 (Table 1)"),
+            Row("r2r_cpu", "EGP (r2r_cpu)", config="r2r_cpu", budget=Budget(4000, 12000), paper="SR 52 (Table 1)"),
+            # The paper's Table 3 planning and supervision rows (its R2R val_unseen SR beside each).
+            Row("r2r_cpu_mp0_channels1", "EGP, no message passing, 1 channel", config="r2r_cpu_mp0_channels1",
+                budget=Budget(4000, 12000), paper="SR 42"),
+            Row("r2r_cpu_sup_shortest", "EGP, shortest-path supervision", config="r2r_cpu_sup_shortest",
+                budget=Budget(4000, 12000), paper="SR 46"),
+            Row("r2r_cpu_channels1", "EGP, 2 message-passing steps, 1 channel", config="r2r_cpu_channels1", seeds=2,
+                budget=Budget(4000, 12000), paper="SR 50 (3 steps)"),
         ),
         baseline="r2r_cpu_local",
         data_note=("real R2R (`../shared/data`: the 90 Matterport3D graphs, the R2R train / val_seen / val_unseen "
