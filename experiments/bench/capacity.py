@@ -21,6 +21,7 @@ import pathlib
 
 import numpy as np
 
+from egp_jax import fileio
 from egp_jax import presets as configs
 from egp_jax.planning import graph as graph_lib
 from egp_jax.training import train as train_lib
@@ -74,7 +75,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(json.dumps(result, indent=1))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=1) + "\n")
+        fileio.atomic_write_text(args.out, json.dumps(result, indent=1) + "\n")
     return result
 
 

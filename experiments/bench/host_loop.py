@@ -23,7 +23,13 @@ already ended, and decoder updates along the last decision's jump. It stops as s
 episode has ended. Ties (equal-length routes, equal logits) may break differently from the jitted
 rollout; on real graphs they do not occur in practice, and the test uses a world without them.
 
-Only the EGP policy (`PolicyKind.EGP`) is implemented. Nothing here is jittable.
+What it implements is the greedy (`Mode.ARGMAX`) rollout of the EGP policy (`PolicyKind.EGP`);
+`HostLoopRollout` refuses, with a ValueError naming the setting, a configuration whose jitted
+rollout would compute something it does not: a local-policy agent, actions restricted by
+`max_jump_hops` (below the route length), and the top-K ranker's records (`ranker_loss`, or its
+automatic default where `top_k` is below the world's degree). The execution settings that
+change no greedy output are accepted: `capacity_chunks` (only sampled rollouts are grouped),
+`early_exit` and `remat_decisions`. Nothing here is jittable.
 """
 from __future__ import annotations
 
@@ -375,6 +381,24 @@ def _numpy_batch(batch: EpisodeBatch) -> EpisodeBatch:
     return jax.tree.map(np.asarray, batch)
 
 
+def unsupported(agent: Agent, config: RolloutConfig, max_degree: int) -> str | None:
+    """Why the host loop cannot roll out `agent` with `config` in a world of degree `max_degree`
+    as the jitted greedy rollout does (the setting named), or None where it can."""
+    if agent.config.policy is not PolicyKind.EGP:
+        return f"implements the EGP policy only, got agent.policy={agent.config.policy}"
+    if config.max_jump_hops is not None and config.max_jump_hops < config.route_hops:
+        return (f"rollout.max_jump_hops={config.max_jump_hops} (actions restricted to nodes that few hops "
+                "away) is not implemented; leave it None")
+    weight = config.ranker_weight(agent.config.policy, max_degree)
+    if weight > 0.0:
+        setting = f"{config.ranker_loss}" if config.ranker_loss is not None else "None (automatic)"
+        return (f"rollout.ranker_loss={setting} records the top-K ranker's scores and targets at every "
+                f"decision (weight {weight:g}; top_k={config.top_k}, the world's degree {max_degree}), which the "
+                "host loop does not compute; set rollout.ranker_loss=0.0 (the greedy rollout's other outputs "
+                "do not depend on it)")
+    return None
+
+
 class HostLoopRollout:
     """The host-loop rollout of the EGP agent in `Mode.ARGMAX` (see the module docstring).
 
@@ -384,13 +408,13 @@ class HostLoopRollout:
       sim_params: the world tables (read into NumPy once).
 
     Raises:
-      ValueError: a local-policy agent.
+      ValueError: what the host loop does not implement (`unsupported`).
     """
 
     def __init__(self, agent: Agent, config: RolloutConfig, sim_params: SimParams):
-        if agent.config.policy is not PolicyKind.EGP:
-            raise ValueError("experiments/bench/host_loop.py implements the EGP policy only, got "
-                             f"{agent.config.policy}")
+        problem = unsupported(agent, config, sim_params.max_degree)
+        if problem is not None:
+            raise ValueError(f"experiments/bench/host_loop.py: {problem}")
         self.agent, self.config = agent, config
         self.world = HostWorld.from_sim_params(sim_params)
         self.network = HostNetwork(agent)
@@ -631,4 +655,4 @@ def _trajectory_arrays(traj: list[list[tuple[int, float, float]]], max_len: int)
                       overflow=np.array([len(entries) > max_len for entries in traj]))
 
 
-__all__ = ["HostLoopRollout", "HostNetwork", "HostWorld", "Observations", "angle_features", "observe"]
+__all__ = ["HostLoopRollout", "HostNetwork", "HostWorld", "Observations", "angle_features", "observe", "unsupported"]

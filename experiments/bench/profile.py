@@ -34,8 +34,8 @@ from egp_jax.planning.planner import EGPPlanner
 from egp_jax.presets import R2R
 from egp_jax.training import state as state_lib
 from egp_jax.xla_setup import single_threaded_eigen
-from experiments.bench import graphs, trace
-from experiments.bench import run as bench
+from experiments.bench import graphs, trace, workload
+from experiments.bench.sections.presets import preset_step
 
 
 def planner_step(nodes: int, batch: int, full_graph: bool = False):
@@ -92,9 +92,9 @@ def _profile_train_step(compiled, args: tuple, reps: int, out: pathlib.Path, top
 
 
 def profile_step(batch: int, reps: int, out: pathlib.Path, top: int, data_dir: pathlib.Path,
-                 settings: "bench.BenchSettings | None" = None) -> dict:
+                 settings: workload.BenchSettings | None = None) -> dict:
     """One train step of the benchmark's configuration (default: the `r2r` preset, as `make bench`)."""
-    setup = bench.setup(settings or bench.full_settings(), data_dir)
+    setup = workload.setup(settings or workload.full_settings(), data_dir)
     optimizer = state_lib.make_optimizer(setup.cfg.optim)
     args = (setup.train_state(optimizer), setup.dataset.sim_params, setup.batch(batch))
     compiled = jax.jit(state_lib.make_train_step(setup.agent, setup.cfg.rollout, setup.cfg.optim)).lower(*args).compile()
@@ -104,7 +104,7 @@ def profile_step(batch: int, reps: int, out: pathlib.Path, top: int, data_dir: p
 def profile_preset_step(name: str, reps: int, out: pathlib.Path, top: int, data_dir: str | None = None) -> dict:
     """One train step of preset `name` exactly as `egp train --config name` runs it: its own data
     (or `data_dir`), features and batch size, untrained parameters."""
-    p = bench.preset_step(name, data_dir)
+    p = preset_step(name, data_dir)
     args = (p.state, p.sim_params, p.batch(0))
     return _profile_train_step(p.step_fn.lower(*args).compile(), args, reps, out, top,
                                f"train step ({p.cfg.name}), batch {p.cfg.batch_size}")
@@ -118,13 +118,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--top", type=int, default=25, help="operations listed")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/profile"))
     parser.add_argument("--step", action="store_true", help="profile one whole train step instead of the planner")
-    parser.add_argument("--data", type=pathlib.Path, default=bench.DEFAULT_DATA, help="the real R2R data (--step)")
+    parser.add_argument("--data", type=pathlib.Path, default=workload.DEFAULT_DATA, help="the real R2R data (--step)")
     parser.add_argument("--preset", default=None,
                         help="profile a preset's train step on its own data (e.g. synth, synth_local)")
     args = parser.parse_args(argv)
     if args.preset:
         profile_preset_step(args.preset, args.reps, args.out, args.top,
-                            None if args.data == bench.DEFAULT_DATA else str(args.data))
+                            None if args.data == workload.DEFAULT_DATA else str(args.data))
     elif args.step:
         profile_step(args.batch, args.reps, args.out, args.top, args.data)
     else:

@@ -26,22 +26,24 @@ from collections.abc import Sequence
 
 import jax
 
+from egp_jax import fileio
 from egp_jax.training import state as state_lib
 from egp_jax.xla_setup import single_threaded_eigen
-from experiments.bench import run as bench_run
+from experiments.bench import workload
+from experiments.bench.harness import compile_timed, machine_info, memory_bytes
 
 VARIANTS = ("plain", "remat")
 
 
 def measure(variant: str, batch_size: int, reps: int, data_dir: pathlib.Path) -> dict:
     """One variant's train step at `batch_size`: compile, memory, step times (this process)."""
-    bench = bench_run.setup(bench_run.full_settings(), data_dir)
+    bench = workload.setup(workload.full_settings(), data_dir)
     rollout = dataclasses.replace(bench.cfg.rollout, remat_decisions=variant == "remat")
     optimizer = state_lib.make_optimizer(bench.cfg.optim)
     step_fn = state_lib.make_train_step(bench.agent, rollout, bench.cfg.optim)
     state = bench.train_state(optimizer)
     sim_params, batch = bench.dataset.sim_params, bench.batch(batch_size)
-    compiled, compile_time = bench_run.compile_timed(step_fn, state, sim_params, batch)
+    compiled, compile_time = compile_timed(step_fn, state, sim_params, batch)
     times = []
     for _ in range(reps + 1):
         t0 = time.perf_counter()
@@ -50,14 +52,14 @@ def measure(variant: str, batch_size: int, reps: int, data_dir: pathlib.Path) ->
         times.append(time.perf_counter() - t0)
     steps = times[1:]
     return {"variant": variant, "batch": batch_size, "compile": compile_time,
-            "memory": bench_run.memory_bytes(compiled), "loss": float(metrics.loss),
+            "memory": memory_bytes(compiled), "loss": float(metrics.loss),
             "warmup_s": times[0], "times_s": steps, "median_s": statistics.median(steps), "min_s": min(steps)}
 
 
 def _child(variant: str, batch_size: int, reps: int, data_dir: str) -> dict:
     cmd = [sys.executable, "-m", "experiments.bench.remat", "--child", variant, "--batch", str(batch_size),
            "--reps", str(reps), "--data", data_dir]
-    done = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=bench_run.REPO)
+    done = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=workload.REPO)
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
@@ -80,13 +82,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--batch", type=int, nargs="+", default=[28, 64])
     parser.add_argument("--reps", type=int, default=4, help="timed steps per process, after a warm-up step")
     parser.add_argument("--out", default="runs/bench/remat.json")
-    parser.add_argument("--data", default=str(bench_run.DEFAULT_DATA))
+    parser.add_argument("--data", default=str(workload.DEFAULT_DATA))
     parser.add_argument("--child", choices=VARIANTS, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
         print(json.dumps(measure(args.child, args.batch[0], args.reps, pathlib.Path(args.data))))
         return 0
-    machine, runs = bench_run.machine_info(), []  # the date and load at the start
+    machine, runs = machine_info(), []  # the date and load at the start
     for batch_size in args.batch:
         for variant in ("plain", "remat", "remat", "plain"):
             runs.append(_child(variant, batch_size, args.reps, args.data))
@@ -94,11 +96,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"batch {batch_size} {variant:5s}: compile {r['compile']['compile_s']:.1f} s, "
                   f"temp {r['memory']['temp'] / 2**30:.2f} GiB, step median {r['median_s']:.2f} s "
                   f"(min {r['min_s']:.2f}, loss {r['loss']:.4f})", flush=True)
-    machine["load_end"] = bench_run.machine_info()["load_start"]
+    machine["load_end"] = machine_info()["load_start"]
     result = {"machine": machine, "reps": args.reps, "runs": runs, "summary": summarise(runs)}
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1))
+    fileio.atomic_write_text(out, json.dumps(result, indent=1))
     for batch_size, row in result["summary"].items():
         ratio = row["ratio"]
         print(f"batch {batch_size}: remat/plain step {ratio['step_median_s']:.2f}x, compile {ratio['compile_s']:.2f}x, "

@@ -17,6 +17,8 @@ import time
 
 import jax
 
+from egp_jax import fileio
+
 
 def op_sources(hlo_text: str) -> dict[str, str]:
     """HLO instruction name -> the `op_name` metadata of the JAX operation it came from.
@@ -67,7 +69,7 @@ def trace_op_times(compiled, args, reps: int, out: pathlib.Path) -> tuple[float,
     jax.block_until_ready(compiled(*args))
     out.mkdir(parents=True, exist_ok=True)
     hlo = compiled.as_text()
-    (out / "program.hlo.txt").write_text(hlo)
+    fileio.atomic_write_text(out / "program.hlo.txt", hlo)
     trace_dir = out / "trace"
     start = time.perf_counter()
     jax.profiler.start_trace(str(trace_dir))

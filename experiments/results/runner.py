@@ -18,10 +18,10 @@ from egp_jax.agent.networks import PolicyKind
 from egp_jax.config import Config
 from egp_jax.evaluation import evaluate
 from egp_jax.evaluation.evaluate import decision_summary
-from egp_jax.training import parallel, runs, train
-from egp_jax.training import state as state_lib
+from egp_jax.training import runs, train
 from experiments.results.records import Records, machine, row_config, row_fingerprint, timestamp
 from experiments.results.tables import METRICS, SCORE_SPLIT, Budget, Row, Table
+from experiments.steps import build_train_step
 
 CONVERGED_FRACTION = 0.75  # the best evaluation must lie in this first fraction of the run
 
@@ -245,26 +245,13 @@ def measure_step_times(rows: list[tuple[Table, Row, pathlib.Path]], data_dir: st
     import jax
 
     def setup(table: Table, row: Row, run_dir: pathlib.Path):
-        cfg = row_config(table, row, 0, data_dir)
-        try:
-            # Training's splits, so that the world, and with it the step's program, is training's.
-            loaded = runs.load_run(run_dir, train.training_splits(cfg), checkpoint="latest")
-            cfg, dataset, state, mesh = loaded.config, loaded.dataset, loaded.train_state, loaded.mesh
-        except (FileNotFoundError, ValueError):
-            dataset = train.prepare_dataset(cfg, progress=False)
-            cfg = state_lib.effective_config(cfg, dataset)
-            mesh = parallel.make_mesh(cfg.devices)
-            state = state_lib.fresh_train_state(cfg, dataset, mesh)
-        # The same jitted step as training (cached on agent, configs and mesh): no new compile
-        # when the row was trained in this process.
-        step_fn = state_lib.make_train_step(state_lib.make_agent(cfg), cfg.rollout, cfg.optim, mesh)
-        split = dataset.splits[cfg.data.train_split]
-        batches = [parallel.shard_batch(split.batch(state_lib.batch_indices(cfg.seed, 10_000 + i, len(split), cfg.batch_size)), mesh)
-                   for i in range(steps)]
-        sim_params = parallel.replicate(dataset.sim_params, mesh)
-        state, metrics = step_fn(state, sim_params, batches[0])
+        # Training's own step on the row's seed-0 run (its latest checkpoint, else fresh), on
+        # training's mesh: no new compile when the row was trained in this process.
+        built = build_train_step(row_config(table, row, 0, data_dir), run_dir=run_dir, on_mesh=True)
+        batches = [built.batch(10_000 + i) for i in range(steps)]
+        state, metrics = built.step_fn(built.state, built.sim_params, batches[0])
         jax.block_until_ready(metrics)
-        return [step_fn, state, sim_params, batches]
+        return [built.step_fn, state, built.sim_params, batches]
 
     def timed(live: list) -> list[float]:
         step_fn, state, sim_params, batches = live
