@@ -245,13 +245,14 @@ def main(argv: list[str] | None = None) -> int:
     single_threaded_eigen()
 
     args = build_parser().parse_args(argv)
+    name = " ".join(filter(None, [args.command, getattr(args, "data_command", None)]))
     try:
         args.fn(args)
     except (DataError, ValueError, OSError) as err:  # bad input, a run folder's state, a full disk
-        print(f"egp {args.command}: error: {_one_line(err)}", file=sys.stderr)
+        print(f"egp {name}: error: {_one_line(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"egp {args.command}: interrupted", file=sys.stderr)
+        print(f"egp {name}: interrupted", file=sys.stderr)
         return 130
     return 0
 

@@ -34,7 +34,9 @@ def fault_point(name: str) -> None:
     spec = os.environ.get(FAULT_ENV)
     if not spec:
         return
-    point, _, count = spec.partition(":")
+    point, _, count = spec.rpartition(":")
+    if not count.isdigit():  # no count: the whole spec names the point (names hold colons)
+        point, count = spec, ""
     if point != name:
         return
     _fault_hits[name] = _fault_hits.get(name, 0) + 1

@@ -7,7 +7,8 @@
   20 minutes on a 2-core CPU (smaller dims than the paper; see README for the measured run).
 * `r2r`: the original code's R2R hyper-parameters (hidden 512, planner 256, 3 channels, 6
   proxies, pooling dim 32, 3 message-passing steps, 10 decisions, batch 28, lr 1e-4) on the real
-  graphs; features default to `synthetic` 2048-d until real ResNet features are supplied.
+  graphs; it needs its image features named (`data.features`: a ResNet TSV, .npz or .h5 file,
+  or `synthetic` / `none` said explicitly) and refuses to run until they are.
 * `r4r`: as `r2r` with 20 decisions on the R4R files.
 * `r2r_cpu`, `r4r_cpu` (and their `_local` baselines): the synth widths on the real graphs and
   instructions without image features, sized for the 2-core CPU (the real-data result tables);
@@ -26,7 +27,7 @@ from dataclasses import replace
 from egp_jax.agent.networks import AgentConfig, PolicyKind
 from egp_jax.agent.rollout import RolloutConfig
 from egp_jax.agent.supervision import Supervision
-from egp_jax.config import Config, DataConfig, OptimConfig
+from egp_jax.config import REQUIRED_FEATURES, Config, DataConfig, OptimConfig
 from egp_jax.planning.planner import PlannerConfig, PoolNorm
 
 R2R_AGENT = AgentConfig(
@@ -36,7 +37,10 @@ R2R_AGENT = AgentConfig(
 
 R2R = Config(
     name="r2r",
-    data=DataConfig(data_dir="../shared/data", features="synthetic", feature_size=2048),
+    # Image features must be named (`--set data.features=PATH`, or `synthetic` / `none` said
+    # explicitly): training and evaluation refuse the preset until then (`Config.validate`).
+    # `feature_size` is for `synthetic` (ResNet-152's 2048).
+    data=DataConfig(data_dir="../shared/data", features=REQUIRED_FEATURES, feature_size=2048),
     agent=R2R_AGENT,
     rollout=RolloutConfig(max_decisions=10, top_k=16, supervision=Supervision.GRAPH_NDTW),
     optim=OptimConfig(learning_rate=1e-4),

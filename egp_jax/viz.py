@@ -11,7 +11,9 @@ node is present at decision t when `step_added <= t`; the visited nodes at t are
 the nodes chosen before t; an edge is present when its source is visited and its target
 present (every edge leaves a visited node and is added when that node is expanded).
 
-Matplotlib with the Agg backend; nothing here is jittable.
+Each picture is its own `matplotlib.figure.Figure` on an Agg canvas, written atomically
+(`fileio.atomic_path`): no pyplot, and matplotlib's backend and rcParams stay as the caller set
+them (a notebook keeps its own). Nothing here is jittable.
 """
 from __future__ import annotations
 
@@ -22,19 +24,18 @@ import re
 import textwrap
 from typing import Sequence
 
-import matplotlib
+import jax
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import jax  # noqa: E402  (after the backend choice)
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from egp_jax.agent import rollout  # noqa: E402
-from egp_jax.agent.networks import Agent  # noqa: E402
-from egp_jax.agent.rollout import Mode, RolloutConfig  # noqa: E402
-from egp_jax.compiled import per_model_cache  # noqa: E402
-from egp_jax.env.episodes import EpisodeBatch  # noqa: E402
-from egp_jax.env.world import SimParams  # noqa: E402
+from egp_jax import fileio
+from egp_jax.agent import rollout
+from egp_jax.agent.networks import Agent
+from egp_jax.agent.rollout import Mode, RolloutConfig
+from egp_jax.compiled import per_model_cache
+from egp_jax.env.episodes import EpisodeBatch
+from egp_jax.env.world import SimParams
 from egp_jax.training import runs
 
 VISITED_COLOR = "#1f77b4"
@@ -42,6 +43,26 @@ FRONTIER_COLOR = "#ff7f0e"
 CHOSEN_COLOR = "#d62728"
 REFERENCE_COLOR = "#2ca02c"
 WORLD_COLOR = "#d9d9d9"
+
+
+def new_figure(figsize: tuple[float, float]) -> Figure:
+    """A figure on its own Agg canvas: drawn without pyplot or any global backend (not jittable)."""
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def save_png(fig: Figure, out_path: str | pathlib.Path, dpi: float) -> pathlib.Path:
+    """Writes `fig` as a PNG atomically (a temporary file beside `out_path`, then a rename, see
+    `fileio.atomic_path`), so that a kill leaves the old picture or the new one; returns the path.
+
+    Raises:
+      OSError: the folder does not exist or is not writable, the disk is full.
+    """
+    out_path = pathlib.Path(out_path)
+    with fileio.atomic_path(out_path) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi)  # the temporary name ends in .tmp: say the format
+    return out_path
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,7 +144,8 @@ def draw_episode(
     cols = min(5, n)
     rows = math.ceil(n / cols)
     width = max(3.3 * cols, 7.0)  # room for the legend and the instruction
-    fig, axes = plt.subplots(rows, cols, figsize=(width, 3.8 * rows + 1.2), squeeze=False)
+    fig = new_figure((width, 3.8 * rows + 1.2))
+    axes = fig.subplots(rows, cols, squeeze=False)
     xy = positions[:, :2]
     shown = np.concatenate([reference, trajectory, node_viewpoint[snapshots[-1].node_mask]]) if snapshots else reference
     lo, hi = xy[shown].min(axis=0), xy[shown].max(axis=0)
@@ -188,9 +210,7 @@ def draw_episode(
     fig.tight_layout(h_pad=2.5, rect=(0, 0.03 + 0.35 * legend_rows / height, 1, 1 - (0.1 + 0.17 * title_rows) / height))
     out_path = pathlib.Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_path, dpi=110)
-    plt.close(fig)
-    return out_path
+    return save_png(fig, out_path, dpi=110)
 
 
 @per_model_cache()
@@ -265,7 +285,8 @@ def plot_learning_curves(events_path: str | pathlib.Path, out_path: str | pathli
     events = runs.read_events(events_path)
     train_events = [e for e in events if e.get("event") == "train"]
     eval_events = [e for e in events if e.get("event") == "eval"]
-    fig, (ax_loss, ax_eval) = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig = new_figure((10, 3.6))
+    ax_loss, ax_eval = fig.subplots(1, 2)
     if train_events:
         ax_loss.plot([e["step"] for e in train_events], [e["loss"] for e in train_events], color="black", lw=1.2)
     ax_loss.set_xlabel("step")
@@ -288,7 +309,4 @@ def plot_learning_curves(events_path: str | pathlib.Path, out_path: str | pathli
     if splits:
         ax_eval.legend(fontsize=8)
     fig.tight_layout()
-    out_path = pathlib.Path(out_path)
-    fig.savefig(out_path, dpi=100)
-    plt.close(fig)
-    return out_path
+    return save_png(fig, out_path, dpi=100)

@@ -50,7 +50,10 @@ def enable_compilation_cache(cache_dir: str | pathlib.Path) -> None:
 def enable_default_compilation_cache() -> str | None:
     """The persistent compilation cache of the project's entry points: `$EGP_COMPILATION_CACHE`
     (empty: off), by default `~/.cache/egp_jax/xla`, so that a resumed run, `egp eval` and
-    `egp viz` reuse the training compile. Returns the folder, or None when off."""
+    `egp viz` reuse the training compile. Returns the folder, or None when off.
+
+    Only the command-line entry points call this (a library import never does); the test suite
+    points `EGP_COMPILATION_CACHE` at a private folder of its own (tests/conftest.py)."""
     cache = os.environ.get("EGP_COMPILATION_CACHE", os.path.expanduser("~/.cache/egp_jax/xla"))
     if cache:
         enable_compilation_cache(cache)

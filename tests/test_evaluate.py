@@ -1,16 +1,14 @@
 """Evaluation: the one batched loop (reference agents and models), submissions, run folders."""
 import dataclasses
 import json
-import os
 import pathlib
-import tempfile
 import types
 
 import jax
 import numpy as np
 import pytest
 
-from egp_jax import cli, xla_setup
+from egp_jax import cli
 from egp_jax.agent import rollout as rollout_lib
 from egp_jax import config as config_lib
 from egp_jax import presets as configs
@@ -22,9 +20,6 @@ from egp_jax.evaluation import evaluate, scoring
 from egp_jax.training import checkpoint, parallel, runs, train
 from egp_jax.training import state as state_lib
 
-xla_setup.enable_compilation_cache(
-    os.environ.get("EGP_TEST_XLA_CACHE", os.path.join(tempfile.gettempdir(), "egp_jax_test_xla_cache"))
-)
 SPLITS = ("val_seen", "val_unseen")
 
 

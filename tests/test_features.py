@@ -4,10 +4,14 @@ import csv
 import pathlib
 import sys
 import tracemalloc
-import types
 
 import numpy as np
 import pytest
+
+try:
+    import h5py
+except ImportError:  # the optional hdf5 extra: its tests skip, saying why
+    h5py = None
 
 from egp_jax.env import features as F
 from egp_jax.env.world import ScanGraph, World, load_world
@@ -49,30 +53,17 @@ def write_npz(path, scans, viewpoints, values, compressed=False, **extra):
     save(path, scan=np.array(scans), viewpoint=np.array(viewpoints), features=values, **extra)
 
 
-class FakeH5File(dict):
-    """Stands in for h5py.File (a mapping of dataset name -> array) so the reader's logic is
-    tested where h5py is not installed."""
-
-    store: dict = {}
-
-    def __init__(self, path, mode):
-        super().__init__(FakeH5File.store[str(path)])
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return None
+needs_h5py = pytest.mark.skipif(
+    h5py is None, reason="h5py is not installed, and the HDF5 reader is tested only on files h5py writes: "
+    "pip install -e .[hdf5] (requirements.txt pins it for the tests)")
 
 
-def write_fake_h5(path, scans, viewpoints, values):
-    path.write_bytes(b"fake")
-    FakeH5File.store[str(path)] = {f"{s}_{v}": x for s, v, x in zip(scans, viewpoints, values)}
-
-
-@pytest.fixture
-def fake_h5py(monkeypatch):
-    monkeypatch.setitem(sys.modules, "h5py", types.SimpleNamespace(File=FakeH5File))
+def write_h5(path, scans, viewpoints, values, **dataset_options):
+    """The layout the HDF5 reader reads, written by h5py: one [36, F] dataset per viewpoint,
+    named `<scan>_<viewpoint>` (`dataset_options`: h5py's, e.g. chunks and compression)."""
+    with h5py.File(path, "w") as f:
+        for s, v, x in zip(scans, viewpoints, values):
+            f.create_dataset(f"{s}_{v}", data=x, **dataset_options)
 
 
 WRITERS = {
@@ -80,8 +71,14 @@ WRITERS = {
     "npz": (".npz", write_npz),
     "npz_compressed": (".npz", lambda p, s, v, x: write_npz(p, s, v, x, compressed=True)),
     "npz_fortran": (".npz", lambda p, s, v, x: write_npz(p, s, v, np.asfortranarray(x))),
-    "fake_h5": (".h5", write_fake_h5),
+    "h5": (".h5", write_h5),
+    # float64 values in gzip-compressed chunks of six views: read as float32 (exact here).
+    "h5_gzip_float64": (".h5", lambda p, s, v, x: write_h5(
+        p, s, v, np.asarray(x, np.float64), chunks=(6, np.shape(x)[-1]), compression="gzip")),
 }
+# The writers as test parameters; the HDF5 ones skip, with the reason, where h5py is missing.
+FORMATS = [pytest.param(name, marks=needs_h5py) if suffix == ".h5" else name
+           for name, (suffix, _) in sorted(WRITERS.items())]
 
 
 @pytest.mark.parametrize(
@@ -200,8 +197,8 @@ def test_tsv_duplicate_record(tmp_path):
         F.load_features(path, world)
 
 
-@pytest.mark.parametrize("fmt", sorted(WRITERS))
-def test_missing_required_viewpoint(tmp_path, fmt, fake_h5py):
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_missing_required_viewpoint(tmp_path, fmt):
     world = small_world(("scanA", 3), ("scanB", 2))
     scans, viewpoints, values = all_records(world, feature_size=4)
     keep = [0, 2, 3]  # scanA_vp01 and scanB_vp01 are absent
@@ -213,8 +210,8 @@ def test_missing_required_viewpoint(tmp_path, fmt, fake_h5py):
         F.load_features(path, world)
 
 
-@pytest.mark.parametrize("fmt", sorted(WRITERS))
-def test_absent_not_required_viewpoints_share_the_zero_row(tmp_path, fmt, fake_h5py):
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_absent_not_required_viewpoints_share_the_zero_row(tmp_path, fmt):
     world = small_world(("scanA", 3), ("scanB", 2))
     scans, viewpoints, values = all_records(world, feature_size=4)
     keep = [0, 2, 3]
@@ -233,8 +230,8 @@ def test_absent_not_required_viewpoints_share_the_zero_row(tmp_path, fmt, fake_h
     assert (report.num_fallbacks, report.num_loaded) == (2, 3)
 
 
-@pytest.mark.parametrize("fmt", sorted(WRITERS))
-def test_every_format_round_trips(tmp_path, fmt, fake_h5py):
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_every_format_round_trips(tmp_path, fmt):
     world = small_world(("scanA", 3), ("scanB", 2))
     scans, viewpoints, values = all_records(world, feature_size=6)
     order = [3, 1, 4, 0, 2]
@@ -275,10 +272,11 @@ def test_npz_validation(tmp_path, arrays, message):
     "suffix, write, message",
     [
         (".npz", write_npz, r"features have size 5, expected 3"),
-        (".h5", write_fake_h5, r"dataset 'scanA_scanA_vp00' has shape \(36, 5\), expected \(36, 3\)"),
+        pytest.param(".h5", write_h5, r"dataset 'scanA_scanA_vp00' has shape \(36, 5\), expected \(36, 3\)",
+                     marks=needs_h5py),
     ],
 )
-def test_feature_size_mismatch_for_npz_and_h5(tmp_path, fake_h5py, suffix, write, message):
+def test_feature_size_mismatch_for_npz_and_h5(tmp_path, suffix, write, message):
     path = tmp_path / f"feats{suffix}"
     write(path, ["scanA"], ["scanA_vp00"], np.zeros((1, 36, 5), np.float32))
     with pytest.raises(DataError, match=message):
@@ -357,16 +355,23 @@ def test_hdf5_without_h5py_says_how_to_install(tmp_path, monkeypatch):
         F.load_features(path, small_world(("scanA", 1)))
 
 
-def test_hdf5_with_real_h5py(tmp_path):
-    h5py = pytest.importorskip("h5py", reason="h5py (the optional hdf5 extra) is not installed")
+@needs_h5py
+def test_a_file_that_is_not_hdf5_names_the_file(tmp_path):
+    path = tmp_path / "feats.h5"
+    F.write_tsv(path, ["scanA"], ["scanA_vp00"], np.zeros((1, 36, 2)))  # a TSV under an HDF5 name
+    with pytest.raises(DataError, match=rf"{path}: cannot open HDF5 file"):
+        F.load_features(path, small_world(("scanA", 1)))
+
+
+@needs_h5py
+def test_hdf5_datasets_of_the_wrong_shape_are_named(tmp_path):
     world = small_world(("scanA", 2))
-    scans, viewpoints, values = all_records(world, feature_size=3)
     path = tmp_path / "feats.h5"
     with h5py.File(path, "w") as f:
-        for s, v, x in zip(scans, viewpoints, values):
-            f[f"{s}_{v}"] = x
-    table = F.load_features(path, world)
-    np.testing.assert_array_equal(table.table[1:], values)
+        f.create_dataset("scanA_scanA_vp00", data=np.zeros((36, 4), np.float32))
+        f.create_dataset("scanA_scanA_vp01", data=np.zeros((36 * 4,), np.float32))  # flattened
+    with pytest.raises(DataError, match=r"dataset 'scanA_scanA_vp01' has shape \(144,\), expected \(36, 4\)"):
+        F.load_features(path, world)
 
 
 def tsv_load_peak(tmp_path, num_viewpoints: int, drop: int) -> tuple[int, int]:

@@ -1,24 +1,63 @@
 """The package as a dependency: importing it changes nothing global."""
 import os
 import pathlib
+import stat
 import subprocess
 import sys
+import tempfile
+
+import jax
+import pytest
+
+from egp_jax import xla_setup
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
-def test_importing_the_library_leaves_xla_flags_alone():
+def test_importing_the_library_leaves_xla_flags_and_the_compilation_cache_alone():
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
-    code = ("import os, egp_jax, egp_jax.agent.rollout, egp_jax.training.train; "
-            "print(repr(os.environ.get('XLA_FLAGS')))")
+    env["EGP_COMPILATION_CACHE"] = str(REPO / "must-not-appear")  # read by the CLI's commands only
+    code = ("import os, jax, egp_jax, egp_jax.agent.rollout, egp_jax.training.train, egp_jax.viz, egp_jax.cli; "
+            "print(repr(os.environ.get('XLA_FLAGS')), repr(jax.config.jax_compilation_cache_dir))")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "None"
+    assert out.stdout.strip() == "None None"
+    assert not (REPO / "must-not-appear").exists()
     code = "import os; from egp_jax import xla_setup; xla_setup.single_threaded_eigen(); print(os.environ['XLA_FLAGS'])"
     out = subprocess.run([sys.executable, "-c", code], env=dict(env, XLA_FLAGS="--xla_dump_to=/tmp/x"),
                          capture_output=True, text=True, timeout=120)
     assert out.stdout.split() == ["--xla_dump_to=/tmp/x", "--xla_cpu_multi_thread_eigen=false"]
+
+
+def test_the_tests_compile_into_a_private_folder_of_their_own(xla_cache):
+    """tests/conftest.py: one folder per session, made by mkdtemp (owner-only, an unpredictable
+    name), and the folder the CLI's commands would use in this process too (so that a test that
+    calls `egp_jax.cli.main` never writes to the user's ~/.cache/egp_jax)."""
+    if xla_cache is None:
+        pytest.skip("EGP_TEST_XLA_CACHE is empty: the session runs without a compilation cache")
+    folder = pathlib.Path(xla_cache)
+    assert jax.config.jax_compilation_cache_dir == xla_cache == os.environ["EGP_COMPILATION_CACHE"]
+    assert xla_setup.enable_default_compilation_cache() == xla_cache  # what the CLI's commands call
+    user_cache = pathlib.Path("~/.cache/egp_jax").expanduser()
+    assert folder != user_cache and user_cache not in folder.parents
+    if folder.parent == pathlib.Path(tempfile.gettempdir()) and folder.name.startswith("egp_jax_test_xla_"):
+        # Made by conftest.py (not a folder named by EGP_TEST_XLA_CACHE): private, not a fixed name.
+        assert stat.S_IMODE(folder.stat().st_mode) == 0o700
+        assert folder.name != "egp_jax_test_xla_cache"
+
+
+def test_the_cli_cache_defaults_to_the_user_cache_and_turns_off_when_empty(monkeypatch, tmp_path):
+    turned_on = []
+    monkeypatch.setattr(xla_setup, "enable_compilation_cache", turned_on.append)  # nothing global changes
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.delenv("EGP_COMPILATION_CACHE")
+    assert xla_setup.enable_default_compilation_cache() == str(tmp_path / ".cache" / "egp_jax" / "xla")
+    monkeypatch.setenv("EGP_COMPILATION_CACHE", "")
+    assert xla_setup.enable_default_compilation_cache() is None
+    monkeypatch.setenv("EGP_COMPILATION_CACHE", str(tmp_path / "mine"))
+    assert xla_setup.enable_default_compilation_cache() == str(tmp_path / "mine")
+    assert turned_on == [str(tmp_path / ".cache" / "egp_jax" / "xla"), str(tmp_path / "mine")]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -30,7 +69,7 @@ def test_importing_the_library_leaves_xla_flags_alone():
 import ast  # noqa: E402
 
 LAYERS = (
-    ("errors", "initializers", "xla_setup", "compiled"),
+    ("errors", "initializers", "xla_setup", "compiled", "fileio", "provenance"),
     ("env",),
     ("planning",),
     ("agent",),

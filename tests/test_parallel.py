@@ -4,7 +4,6 @@ import os
 import pathlib
 import subprocess
 import sys
-import tempfile
 import textwrap
 
 import jax
@@ -14,14 +13,11 @@ import optax
 import pytest
 
 from egp_jax import presets as configs
-from egp_jax import xla_setup
 from egp_jax.env import synth
 from egp_jax.training import parallel, train
 from egp_jax.training import state as state_lib
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-XLA_CACHE = os.environ.get("EGP_TEST_XLA_CACHE", os.path.join(tempfile.gettempdir(), "egp_jax_test_xla_cache"))
-xla_setup.enable_compilation_cache(XLA_CACHE)
 
 
 def test_resolve_num_devices():
@@ -69,7 +65,7 @@ DRIVER = textwrap.dedent("""
     from tests.test_parallel import one_step, tiny
 
     from egp_jax import xla_setup
-    xla_setup.enable_compilation_cache(sys.argv[3])
+    xla_setup.enable_default_compilation_cache()  # the session's folder, inherited (tests/conftest.py)
     assert jax.device_count() == 8, jax.devices()
     cfg = tiny(sys.argv[1])
     dataset = train.prepare_dataset(cfg, progress=False)
@@ -103,7 +99,7 @@ def steps(tmp_path_factory):
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=8".strip()
     env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu",
                PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.Popen([sys.executable, "-c", DRIVER, str(data_dir), str(out), XLA_CACHE], env=env,
+    proc = subprocess.Popen([sys.executable, "-c", DRIVER, str(data_dir), str(out)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     cfg = tiny(data_dir)
     dataset = train.prepare_dataset(cfg, progress=False)
@@ -117,7 +113,7 @@ def steps(tmp_path_factory):
         "init": [np.asarray(x) for x in jax.tree.leaves(state.params)],
         "params": [np.asarray(x) for x in jax.tree.leaves(new.params)],
         "mu": [np.asarray(x) for x in jax.tree.leaves(optax.tree.get(new.opt_state, "mu"))],
-        "loss": float(metrics.loss), "grad_norm": float(metrics.grad_norm), "lr": cfg.optim.learning_rate,
+        "loss": float(metrics.loss), "grad_norm": float(metrics.grad_norm), "optim": cfg.optim,
     }
     eight["init"] = [eight[f"arr_{i}"] for i in range(n)]
     eight["params"] = [eight[f"arr_{i}"] for i in range(n, 2 * n)]
@@ -125,11 +121,28 @@ def steps(tmp_path_factory):
     return one, eight
 
 
+ADAM_B1, ADAM_EPS = 0.9, 1e-8  # optax.adam's defaults, which `state_lib.make_optimizer` keeps
+
+
+def clipped_gradient(mu: list[np.ndarray]) -> list[np.ndarray]:
+    """The (clipped) gradient of a first step, from the first moment Adam kept: mu = (1 - b1) g."""
+    return [m.astype(np.float64) / (1 - ADAM_B1) for m in mu]
+
+
+def adam_first_step(init: np.ndarray, g: np.ndarray, optim) -> np.ndarray:
+    """The parameters after Adam's first step, by hand in float64: bias-corrected moments g and
+    g ** 2, so the step is -lr * g / (|g| + eps) per entry (AdamW adds -lr * wd * init)."""
+    return init - optim.learning_rate * (g / (np.abs(g) + ADAM_EPS) + optim.weight_decay * init)
+
+
 def test_eight_device_step_equals_one_device_step(steps):
     """The loss and the (clipped) gradient, read from Adam's first moment, agree to float
-    rounding. Adam's first update is lr * g / (|g| + eps) per entry: where g is near zero, a
-    rounding difference moves that entry by up to 2 lr, so parameters are compared exactly only
-    where the gradient is clearly non-zero, and to 2 lr elsewhere."""
+    rounding, and each side's parameters are Adam's first step from that gradient, clipped to
+    the global norm `grad_clip_norm`, computed here by hand. Adam's first update is
+    lr * g / (|g| + eps) per entry: where g is near zero, a rounding difference between the two
+    sides' gradients moves that entry by up to 2 lr, so the two sides' parameters are compared
+    exactly only where the gradient is clearly non-zero (each against its own hand-computed step
+    everywhere)."""
     one, eight = steps
     assert eight["devices"].tolist() == [8] and bool(eight["replicated"])
     for a, b in zip(one["init"], eight["init"]):
@@ -139,11 +152,22 @@ def test_eight_device_step_equals_one_device_step(steps):
     scale = max(float(np.max(np.abs(m))) for m in one["mu"])
     for a, b in zip(one["mu"], eight["mu"]):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * scale)
-    lr = one["lr"]
+    optim = one["optim"]
+    assert optim.grad_clip_norm > 0
+    for side in (one, eight):
+        grads = clipped_gradient(side["mu"])
+        # Clipping by the global norm: the gradient Adam saw has norm min(|raw gradient|, clip)
+        # (the raw norm was 1.25 here on 2026-12-21, so the clip of 1.0 acts).
+        norm = float(np.sqrt(sum(np.sum(g ** 2) for g in grads)))
+        assert norm == pytest.approx(min(float(side["grad_norm"]), optim.grad_clip_norm), rel=1e-5)
+        for p, init, g in zip(side["params"], side["init"], grads):
+            # float32 parameters: their rounding, and optax's float32 arithmetic (its bias
+            # correction 1 - 0.999 is 1.3e-5 off in float32: 7e-6 of a step).
+            np.testing.assert_allclose(p, adam_first_step(init, g, optim), rtol=2e-7,
+                                       atol=2e-5 * optim.learning_rate)
     for p1, p8, m in zip(one["params"], eight["params"], one["mu"]):
         clear = np.abs(m) > 1e-3 * scale
         np.testing.assert_allclose(p8[clear], p1[clear], rtol=0, atol=1e-6)
-        assert float(np.max(np.abs(p8 - p1), initial=0.0)) <= 2 * lr + 1e-6
     # The update moved the parameters, so the comparison above is not of two copies of init.
     moved = max(float(np.max(np.abs(p - i))) for p, i in zip(one["params"], one["init"]))
     assert moved > 1e-4

@@ -3,18 +3,19 @@ import dataclasses
 import json
 import os
 import pathlib
-import tempfile
+import subprocess
+import sys
+import textwrap
+import time
 
 import pytest
 
 from egp_jax import config as config_lib
-from egp_jax import xla_setup
 from egp_jax.training import parallel, runs, train
 from egp_jax.training import state as state_lib
 from experiments import results
 
-XLA_CACHE = os.environ.get("EGP_TEST_XLA_CACHE", os.path.join(tempfile.gettempdir(), "egp_jax_test_xla_cache"))
-xla_setup.enable_compilation_cache(XLA_CACHE)
+REPO = pathlib.Path(__file__).resolve().parents[1]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
@@ -124,8 +125,16 @@ def test_a_table_finishes_and_writes_records_report_and_pictures(finished):
     # The best checkpoint's evaluation repeats the training-time evaluation of that step.
     at_best = [p for p in tiny["curve"] if p["step"] == tiny["best_step"]][0]["eval"]["val_unseen"]
     assert at_best["spl"] == pytest.approx(tiny["eval"]["val_unseen"]["metrics"]["spl"], abs=1e-6)
-    assert record["step_seconds"]["rows"]["tiny"]["median_s"] > 0
-    assert summary["equal_time"] is not None
+    # The step times: the one trained row is its own reference; the equal-time budget is the
+    # fastest-converging row's mean steps to its best (8: the cap) times its step seconds, which
+    # gives each row that many steps, so its pick is its best (step 8) and its metrics are those.
+    timed = record["step_seconds"]
+    assert timed["reference"] == "tiny" and set(timed["rows"]) == {"tiny"} and timed["rows"]["tiny"]["ratio"] == 1.0
+    equal = summary["equal_time"]
+    assert equal["budget_seconds"] == pytest.approx(8 * timed["rows"]["tiny"]["median_s"], rel=1e-12)
+    assert set(equal["rows"]) == {"tiny"}  # `random` trains no steps
+    assert equal["rows"]["tiny"]["max_step"] == pytest.approx(8.0) and equal["rows"]["tiny"]["steps"] == [8]
+    assert equal["rows"]["tiny"]["metrics"]["val_unseen"]["spl"][0] == pytest.approx(at_best["spl"])
     table = (base / "docs" / "tiny" / "table.md").read_text()
     assert "At convergence" in table and "At equal training time" in table and "EGP (tiny)" in table
     # The plateau section: the mean SPL of the evaluations after step 6 of 8, and how many there were.
@@ -259,7 +268,8 @@ def test_a_table_killed_mid_row_resumes_to_the_same_result(finished, data_dir, t
         results.run_table(results.get_table("tiny"), out=tmp_path / "runs", record=tmp_path / "docs",
                           data_dir=str(data_dir), progress=False)
     monkeypatch.setattr(checkpoint, "write_integrity", write)
-    assert checkpoint.verify(tmp_path / "runs" / "tiny" / "tiny" / "seed0" / checkpoint.LATEST_DIR / "8")[0] is not None
+    problem, _ = checkpoint.verify(tmp_path / "runs" / "tiny" / "tiny" / "seed0" / checkpoint.LATEST_DIR / "8")
+    assert problem == f"no {checkpoint.INTEGRITY_FILE} (the save did not finish)"  # died before its record
     partial = json.loads((tmp_path / "docs" / "tiny" / "results.json").read_text())
     assert set(partial["seeds"]) == {"random/seed0"}  # the finished row was recorded before the kill
     results.run_table(results.get_table("tiny"), out=tmp_path / "runs", record=tmp_path / "docs",
@@ -279,8 +289,9 @@ def test_the_main_tables_fingerprints_are_stable():
         "e2e1e6c42ff59c31", "95a2c9154a910fe2"]
 
 
-def test_records_of_two_processes_merge(tmp_path):
-    """Two runners on one table (`--only` a row each) never drop each other's records."""
+def test_records_of_two_runners_merge_in_turn(tmp_path):
+    """Two `Records` of one table, each writing in turn (in one process: the merge itself), keep
+    each other's records: every write re-reads the file."""
     table = results.get_table("tiny")
     paths = [tmp_path / "docs" / "results.json", tmp_path / "runs" / "results.json"]
     first, second = results.Records(table, paths), results.Records(table, paths)
@@ -289,6 +300,61 @@ def test_records_of_two_processes_merge(tmp_path):
     first.put(table.row("random"), 1, {"row": "random", "finished": "2026-01-01T00:00:02"})
     for path in paths:
         assert set(json.loads(path.read_text())["seeds"]) == {"random/seed0", "random/seed1", "tiny/seed0"}
+
+
+# One runner process of `test_records_of_two_processes_merge`: it opens the records before the
+# other has written anything, then, at the parent's signal, writes one record per seed; after
+# each write it reads both files back and counts its own records missing from them (the other
+# process's write, made from a read older than this write, would drop them), printing the count.
+RECORDS_WRITER = textwrap.dedent("""
+    import json, pathlib, sys, time
+    from experiments import results
+    table = results.get_table("tiny")
+    row, base, count = table.row(sys.argv[1]), pathlib.Path(sys.argv[2]), int(sys.argv[3])
+    paths = [base / "docs" / "results.json", base / "runs" / "results.json"]
+    records = results.Records(table, paths)
+    (base / f"ready_{row.name}").touch()
+    deadline = time.monotonic() + 300
+    while not (base / "go").exists():
+        assert time.monotonic() < deadline, "the parent never said go"
+        time.sleep(0.001)
+    missing = 0
+    for seed in range(count):
+        records.put(row, seed, {"row": row.name, "seed": seed, "finished": f"2026-01-01T00:{seed // 60:02d}:{seed % 60:02d}"})
+        for path in paths:
+            seen = json.loads(path.read_text())["seeds"]
+            missing += sum(f"{row.name}/seed{s}" not in seen for s in range(seed + 1))
+    print(missing)
+""")
+
+
+def test_records_of_two_processes_merge(tmp_path):
+    """Two runner processes on one table (`--only` a row each) write their records at the same
+    time (each opened the records before either wrote): none is lost, in either file."""
+    count = 30
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    procs = [subprocess.Popen([sys.executable, "-c", RECORDS_WRITER, row, str(tmp_path), str(count)], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for row in ("random", "tiny")]
+    try:
+        deadline = time.monotonic() + 300
+        while not all((tmp_path / f"ready_{row}").exists() for row in ("random", "tiny")):
+            assert all(p.poll() is None for p in procs), [p.communicate()[1][-2000:] for p in procs]
+            assert time.monotonic() < deadline, "the writers never got ready"
+            time.sleep(0.01)
+        (tmp_path / "go").touch()
+        outcomes = [p.communicate(timeout=300) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    assert [p.returncode for p in procs] == [0, 0], [err[-2000:] for _, err in outcomes]
+    assert [int(out.split()[-1]) for out, _ in outcomes] == [0, 0]  # at no moment was a record dropped
+    expected = {f"{row}/seed{seed}": {"row": row, "seed": seed,
+                                      "finished": f"2026-01-01T00:{seed // 60:02d}:{seed % 60:02d}"}
+                for row in ("random", "tiny") for seed in range(count)}
+    for path in (tmp_path / "docs" / "results.json", tmp_path / "runs" / "results.json"):
+        assert json.loads(path.read_text())["seeds"] == expected, path
 
 
 def test_the_jumps_off_diagnostic_adds_to_the_records_and_the_report(finished, data_dir, tmp_path):
@@ -323,4 +389,8 @@ def test_step_times_pair_every_row_with_the_reference(finished, data_dir):
                                      reference=table.baseline, steps=2, rounds=2)
     assert out["reference"] == "tiny" and set(out["rows"]) == {"tiny", "tiny_twin"}
     assert out["rows"]["tiny"]["ratio"] == 1.0
-    assert out["rows"]["tiny_twin"]["ratio"] > 0 and out["rows"]["tiny_twin"]["median_s"] > 0
+    # One other row: the reference's rounds are exactly those it alternated with the twin, so the
+    # twin's ratio is the quotient of the two medians (a ratio to anything else would not be).
+    twin, ref = out["rows"]["tiny_twin"], out["rows"]["tiny"]
+    assert twin["ratio"] == pytest.approx(twin["median_s"] / ref["median_s"], rel=1e-12)
+    assert (out["steps_per_round"], out["rounds"]) == (2, 2)

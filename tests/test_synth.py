@@ -4,22 +4,29 @@ import csv
 import hashlib
 import json
 import math
+import os
 import pathlib
 import re
+import signal
+import subprocess
+import sys
 
 import networkx as nx
 import numpy as np
 import pytest
 
 from egp_jax.env import episodes, synth
+from egp_jax.env.dataset import DataConfig, load_dataset
 from egp_jax.env import features as feature_io
 from egp_jax.env.synth import dataset, houses, instructions, objects, paths
 from egp_jax.env.synth import features as synth_features
 from egp_jax.env.synth.houses import RoomType
 from egp_jax.env.tokenizer import Vocabulary, tokenize
 from egp_jax.env.world import load_world
+from egp_jax.errors import DataError
 
 SPLITS = ("train", "val_seen", "val_unseen", "test")
+REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
 def _all_files(root: pathlib.Path) -> dict[str, bytes]:
@@ -95,15 +102,52 @@ def test_unknown_size_lists_the_valid_ones(tmp_path):
         synth.generate(tmp_path, size="huge", progress=False)
 
 
-def test_regenerating_removes_stale_files(tmp_path):
-    stale = tmp_path / "connectivity" / "AAAAAAAAAAA_connectivity.json"
-    stale.parent.mkdir(parents=True)
-    stale.write_text("[]")
-    (tmp_path / "features").mkdir()
-    (tmp_path / dataset.FEATURES_TSV).write_text("")
-    synth.generate(tmp_path, seed=0, size="small", progress=False)
-    assert not stale.exists()
-    assert not (tmp_path / dataset.FEATURES_TSV).exists()
+def test_regenerating_removes_the_earlier_generations_stale_files_and_nothing_else(tmp_path):
+    """Regenerated with another seed and no TSV, the folder loses exactly the earlier
+    generation's files that the new one does not write; a file of the user's stays."""
+    first = synth.generate(tmp_path, seed=1, size="small", write_tsv=True, progress=False)
+    mine = tmp_path / "connectivity" / "notes.txt"
+    mine.write_text("the user's own file")
+    second = synth.generate(tmp_path, seed=0, size="small", progress=False)
+    stale = set(first["files"]) - set(second["files"])
+    assert dataset.FEATURES_TSV in stale and any(f.startswith("connectivity/") for f in stale)
+    assert not any((tmp_path / f).exists() for f in stale)
+    assert all((tmp_path / f).is_file() for f in second["files"])
+    assert mine.read_text() == "the user's own file"
+    assert not (tmp_path / dataset.INCOMPLETE_MARKER).exists()
+
+
+def test_a_folder_of_someone_elses_files_is_refused_before_anything_is_written(tmp_path):
+    real = tmp_path / "real"
+    graph = real / "connectivity" / "17DRP5sb8fy_connectivity.json"
+    graph.parent.mkdir(parents=True)
+    graph.write_text("[]")
+    (real / "R2R").mkdir()
+    (real / "R2R" / "R2R_train.json").write_text("[]")
+    before = {p: p.read_bytes() for p in real.rglob("*") if p.is_file()}
+    with pytest.raises(DataError, match="did not write"):
+        synth.generate(real, seed=0, size="small", progress=False)
+    assert {p: p.read_bytes() for p in real.rglob("*") if p.is_file()} == before
+
+
+def test_an_interrupted_generation_is_seen_by_the_loader_and_regenerated(tmp_path):
+    """Killed while writing the features (SIGKILL at the npz's atomic rename), the folder keeps
+    its in-progress marker: loading it is an error naming the cause, generating again finishes
+    it, byte-identical to an uninterrupted generation."""
+    out = tmp_path / "synth_small"
+    code = ("from egp_jax.env import synth; import sys; "
+            f"synth.generate({str(out)!r}, seed=0, size='small', progress=False)")
+    env = dict(os.environ, EGP_FAULT_AT="write:synth_features.npz")
+    killed = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, cwd=REPO)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr.decode()[-2000:]
+    assert (out / dataset.INCOMPLETE_MARKER).is_file() and not (out / "manifest.json").exists()
+    assert not (out / dataset.FEATURES_NPZ).exists()  # the atomic write left no half file
+    cfg = DataConfig(data_dir=str(out), features="auto")
+    with pytest.raises(DataError, match="interrupted"):
+        load_dataset(cfg, ["train"])
+    again = synth.generate(out, seed=0, size="small", progress=False)
+    reference = synth.generate(tmp_path / "reference", seed=0, size="small", progress=False)
+    assert again["files"] == reference["files"]
 
 
 def test_manifest_counts_and_hashes(data, entries):

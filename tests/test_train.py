@@ -6,7 +6,6 @@ import os
 import pathlib
 import subprocess
 import sys
-import tempfile
 import textwrap
 import weakref
 
@@ -20,7 +19,6 @@ import pytest
 from egp_jax import compiled
 from egp_jax import config as config_lib
 from egp_jax import presets as configs
-from egp_jax import xla_setup
 from egp_jax.config import OptimConfig
 from egp_jax.env.dataset import load_vocab
 from egp_jax.env.episodes import load_r2r_entries, split_path
@@ -31,10 +29,6 @@ from egp_jax.training import checkpoint, parallel, runs, train
 from egp_jax.training import state as state_lib
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-# The rollout's compile dominates these tests; a persistent cache lets the subprocesses (and
-# later runs) load the programs this process compiled.
-XLA_CACHE = os.environ.get("EGP_TEST_XLA_CACHE", os.path.join(tempfile.gettempdir(), "egp_jax_test_xla_cache"))
-xla_setup.enable_compilation_cache(XLA_CACHE)
 STEPS = 8
 EVAL_EPISODES = 6  # the first two paths' instructions (three each), so the scorer can check them
 
@@ -166,11 +160,25 @@ def test_loss_falls_on_a_fixed_batch(data_dir):
     assert float(metrics.target_accuracy) > 0.5
 
 
-def test_run_folder(full_run):
+def test_run_folder(full_run, data_dir):
     run_dir, out = full_run
+    # config.json by hand: the fields this test set, and what the data implied (the vocabulary size).
+    vocab_size = len(load_vocab(tiny_config(data_dir).data))
+    written = json.loads((run_dir / runs.CONFIG_FILE).read_text())
+    assert {k: written[k] for k in ("name", "batch_size", "eval_batch_size", "num_iterations", "eval_every",
+                                    "log_every", "checkpoint_every", "max_checkpoints")} == {
+        "name": "tiny", "batch_size": 8, "eval_batch_size": 8, "num_iterations": STEPS, "eval_every": 4,
+        "log_every": 2, "checkpoint_every": 2, "max_checkpoints": 2}
+    assert written["data"]["data_dir"] == str(data_dir) and written["data"]["max_eval_episodes"] == EVAL_EPISODES
+    assert written["data"]["eval_splits"] == ["val_seen", "val_unseen"]
+    assert (written["agent"]["vocab_size"], written["agent"]["policy"], written["agent"]["activation"],
+            written["agent"]["planner"]["dtype"], written["rollout"]["supervision"]) == (
+        vocab_size, "egp", "relu", "float32", "graph_ndtw")
+    # Read back, it is the config the run was given, field for field and type for type (tuples,
+    # enums, the activation function, dtypes): a field lost or read back otherwise differs.
     cfg = runs.read_run_config(run_dir)
-    assert cfg.agent.vocab_size == len(load_vocab(cfg.data))
-    assert config_lib.to_json(config_lib.from_json((run_dir / runs.CONFIG_FILE).read_text())) == config_lib.to_json(cfg)
+    given = tiny_config(data_dir)
+    assert cfg == dataclasses.replace(given, agent=dataclasses.replace(given.agent, vocab_size=vocab_size))
     assert out["step"] == STEPS and int(out["train_state"].step) == STEPS
     events = [json.loads(line) for line in (run_dir / runs.METRICS_FILE).read_text().splitlines()]
     train_steps = [e["step"] for e in events if e["event"] == "train"]
@@ -179,7 +187,10 @@ def test_run_folder(full_run):
     assert [e["step"] for e in eval_events] == [4, 8]
     for e in events:
         if e["event"] == "train":
-            assert e["loss"] > 0 and e["episodes_per_s"] > 0 and e["num_invalid_steps"] == 0
+            # The throughput is the batch over the measured seconds per step (a window of log_every
+            # steps; the first one's compile is left out), not a count of steps or of windows.
+            assert e["loss"] > 0 and e["num_invalid_steps"] == 0
+            assert e["episodes_per_s"] * e["s_per_step"] == pytest.approx(cfg.batch_size, rel=1e-9)
     for e in eval_events:
         assert set(e["eval"]) == {"val_seen", "val_unseen"}
         assert e["eval"]["val_unseen"]["num_episodes"] == EVAL_EPISODES
@@ -253,7 +264,7 @@ def test_killed_run_resumes_past_a_partial_checkpoint(full_run, data_dir, tmp_pa
         from egp_jax.training import checkpoint, train
         from egp_jax import config
         from egp_jax import xla_setup
-        xla_setup.enable_compilation_cache(sys.argv[3])
+        xla_setup.enable_default_compilation_cache()  # the session's folder, inherited (tests/conftest.py)
         write = checkpoint.write_integrity
         def write_or_die(step_dir, info):
             if step_dir.parent.name == checkpoint.LATEST_DIR and step_dir.name == "6":
@@ -264,11 +275,12 @@ def test_killed_run_resumes_past_a_partial_checkpoint(full_run, data_dir, tmp_pa
         train.train(cfg, run_dir=sys.argv[2], progress=False)
     """)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.run([sys.executable, "-c", driver, str(cfg_path), str(killed), XLA_CACHE], env=env,
+    proc = subprocess.run([sys.executable, "-c", driver, str(cfg_path), str(killed)], env=env,
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == -9, proc.stderr[-3000:]
     assert (killed / checkpoint.LATEST_DIR / "6").is_dir()
-    assert checkpoint.verify(killed / checkpoint.LATEST_DIR / "6")[0] is not None
+    problem, _ = checkpoint.verify(killed / checkpoint.LATEST_DIR / "6")
+    assert problem == f"no {checkpoint.INTEGRITY_FILE} (the save did not finish)"  # killed before its record
     with pytest.warns(checkpoint.CheckpointWarning, match=r"checkpoints/6"):
         resumed = train.train(tiny_config(data_dir), run_dir=killed, resume=True, progress=False)
     assert resumed["steps_run"] == STEPS - 4

@@ -1,21 +1,22 @@
-"""Pictures: per-decision graph snapshots (hand-made and against a real rollout), PNG files."""
+"""Pictures: per-decision graph snapshots (hand-made and against a real rollout), PNG files, and
+the caller's matplotlib (backend, settings) left as it was."""
 import json
 import os
 import pathlib
-import tempfile
+import subprocess
+import sys
+import textwrap
 
 import jax
 import numpy as np
 import pytest
 
-from egp_jax import viz, xla_setup
+from egp_jax import viz
 from egp_jax.env import synth
 from egp_jax.training import runs
 from tests.test_evaluate import make_run
 
-xla_setup.enable_compilation_cache(
-    os.environ.get("EGP_TEST_XLA_CACHE", os.path.join(tempfile.gettempdir(), "egp_jax_test_xla_cache"))
-)
+REPO = pathlib.Path(__file__).resolve().parents[1]
 PNG = b"\x89PNG\r\n\x1a\n"
 EPISODES = 3  # one batch shape for the rollout test and visualize_run: one compile
 
@@ -104,3 +105,48 @@ def test_learning_curves_png(tmp_path):
     out = viz.plot_learning_curves(path, tmp_path / "curves.png")
     data = out.read_bytes()
     assert data[:8] == PNG and len(data) > 10_000
+
+
+# The caller's matplotlib set-up, chosen before the library is imported (as a notebook's inline
+# backend is), must survive importing egp_jax.viz and drawing with it; a fresh process, so that
+# the import itself is what is tested.
+CALLER_BACKEND = textwrap.dedent("""
+    import json, pathlib, sys
+    import matplotlib
+    matplotlib.use("svg")  # a backend the library does not use (it draws on Agg canvases)
+    before = dict(matplotlib.rcParams)
+    import numpy as np
+    from egp_jax import viz
+    out = pathlib.Path(sys.argv[1])
+    (out / "metrics.jsonl").write_text(json.dumps({"event": "train", "step": 1, "loss": 1.0}) + "\\n")
+    viz.plot_learning_curves(out / "metrics.jsonl", out / "curves.png")
+    # One decision of a two-node graph: from slot 0 the agent jumps to slot 1 (one hop).
+    mask = np.array([[True, True]])
+    snaps = viz.graph_snapshots(
+        np.array([0, 0]), np.array([True, True]), np.array([0]), np.array([1]), np.array([True]), np.array([1]),
+        np.array([False]), np.array([True]), np.array([1]), np.array([1]), np.zeros((1, 2)), mask)
+    positions = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    viz.draw_episode(snaps, np.array([0, 1]), np.array([0]), np.array([1]), positions, np.array([[1], [0]]),
+                     mask.T, 2, np.array([0, 1]), np.array([0, 1]), "a hand-made episode", out / "episode.png")
+    print(json.dumps({
+        "backend": [matplotlib.get_backend(), matplotlib.rcParams["backend"]],
+        "rc_changed": sorted(k for k, v in matplotlib.rcParams.items() if str(before.get(k)) != str(v)),
+        "pyplot": "matplotlib.pyplot" in sys.modules,
+        "files": sorted(p.name for p in out.iterdir()),
+    }))
+""")
+
+
+def test_importing_and_drawing_leave_the_callers_matplotlib_alone(tmp_path):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    env.pop("MPLBACKEND", None)
+    proc = subprocess.run([sys.executable, "-c", CALLER_BACKEND, str(tmp_path)], env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    seen = json.loads(proc.stdout.splitlines()[-1])
+    assert seen["backend"] == ["svg", "svg"]  # matplotlib.use("Agg") at import would make these "agg"
+    assert seen["rc_changed"] == [] and seen["pyplot"] is False  # no pyplot state, no global setting
+    # Written whole, under their names, with no temporary file left beside them.
+    assert seen["files"] == ["curves.png", "episode.png", "metrics.jsonl"]
+    for name in ("curves.png", "episode.png"):
+        assert (tmp_path / name).read_bytes()[:8] == PNG

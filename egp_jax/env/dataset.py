@@ -87,6 +87,11 @@ def load_vocab(data: DataConfig) -> Vocabulary:
     return Vocabulary.build((t for e in train for t in e["instructions"]), min_count=data.min_word_count)
 
 
+# Written first and removed last by `egp data synth` (`egp_jax.env.synth.dataset`): a folder that
+# holds it is an interrupted generation, not a dataset.
+SYNTH_INCOMPLETE_MARKER = ".egp_synth_incomplete"
+
+
 def load_dataset(data: DataConfig, splits: Sequence[str], *, progress: bool = False) -> Dataset:
     """Reads `splits` and everything they need (not jittable).
 
@@ -95,8 +100,10 @@ def load_dataset(data: DataConfig, splits: Sequence[str], *, progress: bool = Fa
 
     Raises:
       DataError: a missing file, a scan without connectivity, a path off its graph, features
-        of the wrong size or missing.
+        of the wrong size or missing, a folder left by an interrupted `egp data synth`.
     """
+    if (pathlib.Path(data.data_dir) / SYNTH_INCOMPLETE_MARKER).is_file():
+        raise DataError(f"{data.data_dir}: an interrupted `egp data synth` left this folder incomplete; run it again")
     entries = {}
     for split in splits:
         path = episodes_lib.split_path(data.data_dir, split, data.dataset)

@@ -43,6 +43,7 @@ from typing import Iterator, Sequence
 import numpy as np
 import tqdm
 
+from egp_jax import fileio
 from egp_jax.env.world import FeatureTable, World
 from egp_jax.errors import DataError
 
@@ -211,7 +212,7 @@ def write_tsv(
         raise ValueError(
             f"{len(scans)} scans, {len(viewpoints)} viewpoints and {features.shape[0]} feature rows differ"
         )
-    with open(path, "w", newline="", encoding="ascii") as f:
+    with fileio.atomic_path(path) as tmp, open(tmp, "w", newline="", encoding="ascii") as f:
         writer = csv.DictWriter(f, delimiter="\t", fieldnames=TSV_FIELDNAMES)
         for scan, viewpoint, feature in zip(scans, viewpoints, features):
             writer.writerow({

@@ -31,6 +31,7 @@ import pathlib
 
 import numpy as np
 
+from egp_jax import fileio
 from egp_jax.env.episodes import load_r2r_entries, resolve_path, validate_entries
 from egp_jax.env.world import World, load_world
 from egp_jax.errors import DataError
@@ -123,5 +124,6 @@ def r4r_cli(
     entries = load_r2r_entries(r2r_path)
     world = load_world(connectivity_dir, {e["scan"] for e in entries})
     r4r = build_r4r(entries, world, source=str(r2r_path))
-    pathlib.Path(out_path).write_text(json.dumps(r4r), encoding="utf-8")
+    pathlib.Path(out_path).parent.mkdir(parents=True, exist_ok=True)
+    fileio.atomic_write_text(out_path, json.dumps(r4r))
     return r4r_counts(r4r)

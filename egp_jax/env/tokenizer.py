@@ -22,6 +22,7 @@ from typing import Iterable
 
 import numpy as np
 
+from egp_jax import fileio
 from egp_jax.errors import DataError
 
 PAD = "<PAD>"
@@ -127,7 +128,7 @@ class Vocabulary:
 
     def save(self, path: str | pathlib.Path) -> None:
         """Writes one word per line, the format `from_file` reads."""
-        pathlib.Path(path).write_text("".join(f"{w}\n" for w in self.words), encoding="utf-8")
+        fileio.atomic_write_text(path, "".join(f"{w}\n" for w in self.words))
 
     def encode_tokens(self, tokens: list[str], max_tokens: int = MAX_TOKENS) -> tuple[np.ndarray, list[str]]:
         """Maps tokens to ids, truncated to `max_tokens - 1` words, then `<EOS>`.

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import tqdm
 
+from egp_jax import fileio
 from egp_jax.agent import rollout
 from egp_jax.agent.networks import Agent, PolicyKind
 from egp_jax.agent.rollout import Mode, RolloutConfig
@@ -166,8 +167,8 @@ def write_result(result: SplitResult, out_dir: str | pathlib.Path, prefix: str) 
     out.mkdir(parents=True, exist_ok=True)
     sub = out / f"{prefix}_{result.split}_submission.json"
     met = out / f"{prefix}_{result.split}_metrics.json"
-    sub.write_text(json.dumps(result.submission))
-    met.write_text(json.dumps(result.summary, indent=2, sort_keys=True))
+    fileio.atomic_write_text(sub, json.dumps(result.submission))
+    fileio.atomic_write_text(met, json.dumps(result.summary, indent=2, sort_keys=True))
     return {"submission": str(sub), "metrics": str(met)}
 
 
@@ -228,7 +229,7 @@ def run_reference_agent(
         max_episodes=max_episodes,
     )
     pathlib.Path(out).parent.mkdir(parents=True, exist_ok=True)
-    pathlib.Path(out).write_text(json.dumps(result.submission))
+    fileio.atomic_write_text(out, json.dumps(result.submission))
     return result.summary
 
 

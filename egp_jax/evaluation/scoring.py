@@ -25,6 +25,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from egp_jax import fileio
 from egp_jax.env.episodes import (
     EpisodeSet,
     instr_ids_of,
@@ -125,7 +126,8 @@ def write_submission(
                 "trajectory": [[str(v), float(a), float(b)] for v, a, b in zip(traj, h, e)],
             }
         )
-    pathlib.Path(path).write_text(json.dumps(out), encoding="utf-8")
+    pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fileio.atomic_write_text(path, json.dumps(out))
 
 
 def trajectory_ids(world: World, scan: int, trajectory: np.ndarray, mask: np.ndarray) -> list[str]:
@@ -390,5 +392,6 @@ def score_cli(
         all_instructions=all_instructions,
     )
     if per_episode_path is not None:
-        pathlib.Path(per_episode_path).write_text(json.dumps(per_episode, indent=1), encoding="utf-8")
+        pathlib.Path(per_episode_path).parent.mkdir(parents=True, exist_ok=True)
+        fileio.atomic_write_text(per_episode_path, json.dumps(per_episode, indent=1))
     return summary

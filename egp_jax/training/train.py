@@ -33,7 +33,7 @@ import tqdm
 from egp_jax import config as config_lib
 from egp_jax import fileio, provenance
 from egp_jax.config import Config
-from egp_jax.env.dataset import Dataset, load_dataset
+from egp_jax.env.dataset import SYNTH_INCOMPLETE_MARKER, Dataset, load_dataset
 from egp_jax.env.episodes import EpisodeSet
 from egp_jax.errors import DataError, RunFolderError
 from egp_jax.evaluation import evaluate
@@ -95,7 +95,8 @@ def prepare_dataset(cfg: Config, *, generate_data: bool = True, progress: bool =
       DataError: the data folder is missing and is not a synth folder (or generation is off).
     """
     data_dir = pathlib.Path(cfg.data.data_dir)
-    if not data_dir.exists():
+    interrupted = (data_dir / SYNTH_INCOMPLETE_MARKER).is_file()
+    if not data_dir.exists() or (interrupted and synth_size_of(data_dir) is not None and generate_data):
         size = synth_size_of(data_dir)
         if size is None or not generate_data:
             raise DataError(
@@ -289,25 +290,27 @@ def _restore(cfg: Config, dataset: Dataset, run_dir: pathlib.Path, mesh: jax.sha
     found = checkpoint_lib.checkpoint_steps(run_dir)
     if not found:
         return train_state, 0, best  # nothing saved yet: the run starts (again) at step 0
-    ckpts = checkpoint_lib.RunCheckpoints(run_dir, cfg.max_checkpoints)
-    try:
-        problems: list[str] = []
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", checkpoint_lib.CheckpointWarning)  # reported below, all at once
-            restored = ckpts.latest.restore_newest(train_state, problems)
-        if restored is None:
-            if checkpoint_lib.LATEST_DIR not in found:
-                problems.append(f"{checkpoint_lib.LATEST_DIR}/ holds no step (only {checkpoint_lib.BEST_DIR}/ does)")
-            raise RunFolderError(
-                f"{run_dir}: cannot resume: no checkpoint restores ({'; '.join(problems)}). Nothing was changed; "
-                f"--restart moves this run aside into {run_dir / RESTARTED_DIR} and starts over")
-        for step in reversed(ckpts.best.steps()):
-            problem, info = checkpoint_lib.verify(ckpts.best.step_dir(step))
-            if problem is None and step <= restored.step:
-                best = {"step": step, "score": float(info["score"]), "split": best["split"]}
-                break
-    finally:
-        ckpts.close()
+    problems: list[str] = []
+    restored = None
+    if checkpoint_lib.LATEST_DIR in found:  # opened only where it exists: a refusal creates nothing
+        latest = checkpoint_lib.CheckpointStore(run_dir / checkpoint_lib.LATEST_DIR, cfg.max_checkpoints)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", checkpoint_lib.CheckpointWarning)  # reported below, all at once
+                restored = latest.restore_newest(train_state, problems)
+        finally:
+            latest.close()
+    else:
+        problems.append(f"{checkpoint_lib.LATEST_DIR}/ holds no step (only {checkpoint_lib.BEST_DIR}/ does)")
+    if restored is None:
+        raise RunFolderError(
+            f"{run_dir}: cannot resume: no checkpoint restores ({'; '.join(problems)}). Nothing was changed; "
+            f"--restart moves this run aside into {run_dir / RESTARTED_DIR} and starts over")
+    for step in reversed(found.get(checkpoint_lib.BEST_DIR, [])):
+        problem, info = checkpoint_lib.verify(run_dir / checkpoint_lib.BEST_DIR / str(step))
+        if problem is None and step <= restored.step:
+            best = {"step": step, "score": float(info["score"]), "split": best["split"]}
+            break
     for problem in problems:
         print(f"{run_dir}: skipping a checkpoint that does not restore: {problem}", file=sys.stderr)
     return restored.tree, restored.step, best

@@ -246,13 +246,12 @@ def format_report(table: Table, records: Records, summary: dict) -> str:
 
 
 def plot_table(table: Table, records: Records, summary: dict, out_path: pathlib.Path) -> pathlib.Path:
-    """Bars of SR and SPL per row and split at convergence, every seed a point."""
-    import matplotlib
+    """Bars of SR and SPL per row and split at convergence, every seed a point (a PNG written
+    atomically, drawn without pyplot: `viz.new_figure`, `viz.save_png`)."""
+    from egp_jax import viz  # matplotlib is imported only to draw
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(table.splits), figsize=(4.2 * len(table.splits), 3.6), squeeze=False)
+    fig = viz.new_figure((4.2 * len(table.splits), 3.6))
+    axes = fig.subplots(1, len(table.splits), squeeze=False)
     width = 0.8 / max(len(table.rows), 1)
     for ax, split in zip(axes[0], table.splits):
         for i, row in enumerate(table.rows):
@@ -272,21 +271,17 @@ def plot_table(table: Table, records: Records, summary: dict, out_path: pathlib.
     axes[0][0].legend(fontsize=7)
     fig.suptitle(f"{table.name}: at convergence (bars: mean; points: seeds)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(out_path, dpi=100)
-    plt.close(fig)
-    return out_path
+    return viz.save_png(fig, out_path, dpi=100)
 
 
 def plot_curves(table: Table, records: Records, summary: dict, out_path: pathlib.Path) -> pathlib.Path:
     """Score-split selection metric (`select_metric`) of every trained seed against iterations
-    and against training time."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    and against training time (a PNG written atomically, drawn without pyplot)."""
+    from egp_jax import viz  # matplotlib is imported only to draw
 
     metric = select_metric(table)
-    fig, (ax_it, ax_t) = plt.subplots(1, 2, figsize=(10, 3.8))
+    fig = viz.new_figure((10, 3.8))
+    ax_it, ax_t = fig.subplots(1, 2)
     for i, row in enumerate(table.rows):
         if not row.trained:
             continue
@@ -307,9 +302,7 @@ def plot_curves(table: Table, records: Records, summary: dict, out_path: pathlib
             ax.legend(fontsize=7)
     fig.suptitle(f"{table.name}: learning curves, one line per seed", fontsize=10)
     fig.tight_layout()
-    fig.savefig(out_path, dpi=100)
-    plt.close(fig)
-    return out_path
+    return viz.save_png(fig, out_path, dpi=100)
 
 
 def write_report(table: Table, records: Records, dirs: list[pathlib.Path]) -> dict:

@@ -6,6 +6,8 @@ import pathlib
 import sys
 from typing import Callable
 
+from egp_jax import fileio
+
 SCORE_SPLIT = "val_unseen"
 # The metrics a report can show: (column, summary key, scale to the printed unit).
 METRICS = [("TL", "trajectory_length", 1.0), ("NE", "nav_error", 1.0), ("SR", "success_rate", 100.0),
@@ -217,7 +219,7 @@ def prepare_real_features(target: pathlib.Path, shared: pathlib.Path = SHARED_DA
         out = target / "R2R" / f"R2R_{split}.json"
         if not out.is_file():
             out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(source.read_text())
+            fileio.atomic_write_text(out, source.read_text())
 
 
 def get_table(name: str) -> Table:

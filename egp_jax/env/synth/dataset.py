@@ -9,7 +9,15 @@ Layout of the output directory (the same as the real data's, so the same readers
   features/synth_features.tsv  (only with write_tsv: the standard ResNet TSV format)
   vocab/train_vocab.txt        (the R2R baseline's build_vocab over the train split)
   manifest.json                (seed, size, version, counts, the scans of each split, and
-                                every file's size and sha256)
+                                every file's size and sha256; written last)
+
+The generator writes only where it may: a missing or empty folder, or one that holds its own
+manifest (an earlier generation) or its own in-progress marker (`INCOMPLETE_MARKER`, an
+interrupted one). Anything else is refused before a file is touched, and it never deletes a file
+it did not write: files of an earlier generation that the new one does not write are removed
+only when the earlier manifest (or marker) lists them. The marker is written first and removed
+after the manifest, so a generation killed midway is seen (`check_complete`, which the loaders
+call) and regenerated, never read as a dataset. Every file is written atomically.
 
 Splits as in R2R: `train` and `val_seen` paths come from the training buildings (val_seen's
 are new start-goal pairs), `val_unseen` and `test` from buildings of their own; test entries
@@ -22,6 +30,7 @@ is written with fixed member dates (numpy's own `savez` stamps the current time)
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -33,7 +42,10 @@ import zipfile
 
 import numpy as np
 
+from egp_jax import fileio
 from egp_jax.env import features as feature_io
+from egp_jax.env.dataset import SYNTH_INCOMPLETE_MARKER as INCOMPLETE_MARKER
+from egp_jax.errors import DataError
 from egp_jax.env.synth import features as synth_features
 from egp_jax.env.synth import houses, instructions, objects, paths
 from egp_jax.env.tokenizer import Vocabulary
@@ -166,9 +178,67 @@ def _entries_for(
     return out
 
 
+MANIFEST = "manifest.json"
+GENERATOR_NAME = "egp_jax.env.synth"
+
+
 def _write_text(path: pathlib.Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text, encoding="utf-8")
+    fileio.atomic_write_text(path, text)
+
+
+def _own_files(out: pathlib.Path) -> set[str] | None:
+    """The files an earlier generation in `out` wrote (from its manifest, or from the marker of
+    an interrupted one), relative to `out`; None when `out` holds files of someone else.
+
+    Raises:
+      DataError: `out` is not a folder.
+    """
+    if not out.exists():
+        return set()
+    if not out.is_dir():
+        raise DataError(f"{out}: not a folder")
+    present = [p for p in out.iterdir()]
+    if not present:
+        return set()
+    for name in (INCOMPLETE_MARKER, MANIFEST):  # an interrupted generation's list covers the older manifest's
+        path = out / name
+        if path.is_file():
+            try:
+                record = json.loads(path.read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                return None
+            if not isinstance(record, dict) or record.get("generator") != GENERATOR_NAME:
+                return None
+            files = record.get("files", {})
+            return set(files if isinstance(files, (dict, list)) else [])
+    return None
+
+
+def _check_writable(out: pathlib.Path) -> set[str]:
+    """The earlier generation's files (see `_own_files`); a DataError when `out` holds other files."""
+    own = _own_files(out)
+    if own is None:
+        sample = sorted(p.name for p in out.iterdir())[:3]
+        raise DataError(
+            f"{out}: the folder holds files that `egp data synth` did not write ({', '.join(sample)}, ...) and no "
+            f"{MANIFEST} of its own; choose an empty or new folder (nothing was written)")
+    return own
+
+
+def _planned_files(scans: list[str], write_tsv: bool) -> set[str]:
+    files = {f"connectivity/{s}_connectivity.json" for s in scans} | {"connectivity/scans.txt", VOCAB_FILE,
+                                                                    FEATURES_NPZ}
+    files |= {f"R2R/R2R_{split}.json" for split in SPLITS}
+    if write_tsv:
+        files.add(FEATURES_TSV)
+    return files
+
+
+def check_complete(data_dir: str | pathlib.Path) -> None:
+    """Raises DataError when `data_dir` holds an interrupted generation (its marker)."""
+    if (pathlib.Path(data_dir) / INCOMPLETE_MARKER).is_file():
+        raise DataError(f"{data_dir}: an interrupted `egp data synth` left this folder incomplete; run it again")
 
 
 class _NpzWriter:
@@ -222,9 +292,10 @@ def generate(
 ) -> dict:
     """Generates a dataset into `out_dir` (created if needed); not jittable.
 
-    Files this generator owns are overwritten; connectivity files of scans that are not in the
-    new dataset, and a TSV when `write_tsv` is off, are removed so that the readers, which glob
-    the directory, see only this dataset.
+    `out_dir` must be missing, empty, or an earlier generation's (its manifest or its
+    interrupted marker; see the module docstring). Files of the earlier generation that this one
+    does not write (connectivity of other scans, a TSV when `write_tsv` is off) are removed, so
+    that the readers, which glob the folder, see only this dataset; no other file is touched.
 
     Args:
       out_dir: the data directory (the layout in the module docstring).
@@ -240,17 +311,25 @@ def generate(
 
     Raises:
       ValueError: an unknown size or a feature size below 1.
+      DataError: `out_dir` holds files this generator did not write (nothing is written).
     """
     preset = size_preset(size)
     feature_size = synth_features.DEFAULT_FEATURE_SIZE if feature_size is None else int(feature_size)
     if feature_size < 1:
         raise ValueError(f"feature_size must be positive, got {feature_size}")
     out = pathlib.Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    earlier = _check_writable(out)
     names_rng = _rng(seed, _STREAM_NAMES)
     splits = (["train"] * preset.train_buildings + ["val_unseen"] * preset.unseen_buildings
               + ["test"] * preset.test_buildings)
     scans = _scan_names(names_rng, len(splits))
+    planned = _planned_files(scans, write_tsv)
+    out.mkdir(parents=True, exist_ok=True)
+    # The marker first (listing every file that may be ours from now on), then the old manifest
+    # goes: from here until the new manifest, the folder reads as an interrupted generation.
+    _write_text(out / INCOMPLETE_MARKER, json.dumps({"generator": GENERATOR_NAME, "files": sorted(earlier | planned)},
+                                                    indent=1) + "\n")
+    (out / MANIFEST).unlink(missing_ok=True)
 
     buildings = []
     entries: dict[str, list[dict]] = {s: [] for s in SPLITS}
@@ -285,10 +364,8 @@ def generate(
 
     conn = out / "connectivity"
     conn.mkdir(parents=True, exist_ok=True)
-    keep = {f"{b.scan}_connectivity.json" for b in buildings}
-    for stale in conn.glob("*_connectivity.json"):
-        if stale.name not in keep:
-            stale.unlink()
+    for stale in sorted(earlier - planned):  # the earlier generation's files this one does not write
+        (out / stale).unlink(missing_ok=True)
     for b in sorted(buildings, key=lambda x: x.scan):
         _write_text(conn / f"{b.scan}_connectivity.json", json.dumps(connectivity_entries(b), separators=(",", ":")))
     _write_text(conn / "scans.txt", "".join(f"{s}\n" for s in sorted(scans)))
@@ -301,10 +378,7 @@ def generate(
 
     _write_features(out, buildings, seed, feature_size, write_tsv, progress)
 
-    files = sorted(
-        p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file() and p.name != "manifest.json"
-        and p.relative_to(out).as_posix().split("/")[0] in ("connectivity", "R2R", "features", "vocab")
-    )
+    files = sorted(planned)
     counts = {
         "buildings": len(buildings),
         "viewpoints": int(sum(b.graph.num_viewpoints for b in buildings)),
@@ -318,7 +392,7 @@ def generate(
             "scans": len({e["scan"] for e in entries[split]}),
         }
     manifest = {
-        "generator": "egp_jax.env.synth",
+        "generator": GENERATOR_NAME,
         "version": GENERATOR_VERSION,
         "seed": seed,
         "size": size,
@@ -331,7 +405,8 @@ def generate(
         },
         "files": {name: {"bytes": (out / name).stat().st_size, "sha256": _sha256(out / name)} for name in files},
     }
-    _write_text(out / "manifest.json", json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    _write_text(out / MANIFEST, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    (out / INCOMPLETE_MARKER).unlink()
     _log(progress, f"done: {out}")
     return manifest
 
@@ -344,10 +419,17 @@ def _write_features(
     scan_col = np.array([b.scan for b in ordered for _ in b.viewpoint_ids], dtype=f"<U{_SCAN_NAME_LENGTH}")
     vp_col = np.array([vp for b in ordered for vp in b.viewpoint_ids], dtype="<U32")
     tsv_path = out / FEATURES_TSV
-    if not write_tsv and tsv_path.exists():
-        tsv_path.unlink()
-    npz = _NpzWriter(out / FEATURES_NPZ)
-    tsv = open(tsv_path, "wb") if write_tsv else None
+    tsv_path.parent.mkdir(parents=True, exist_ok=True)
+    with contextlib.ExitStack() as stack:
+        npz_tmp = stack.enter_context(fileio.atomic_path(out / FEATURES_NPZ))
+        tsv_tmp = stack.enter_context(fileio.atomic_path(tsv_path)) if write_tsv else None
+        _stream_features(npz_tmp, tsv_tmp, ordered, scan_col, vp_col, seed, feature_size, progress)
+
+
+def _stream_features(npz_path: pathlib.Path, tsv_path: pathlib.Path | None, ordered: list[Building],
+                     scan_col: np.ndarray, vp_col: np.ndarray, seed: int, feature_size: int, progress: bool) -> None:
+    npz = _NpzWriter(npz_path)
+    tsv = open(tsv_path, "wb") if tsv_path is not None else None
     try:
         npz.array("scan", scan_col)
         npz.array("viewpoint", vp_col)
