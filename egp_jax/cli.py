@@ -80,7 +80,7 @@ def _cmd_train(args):
         sets.append(f"devices={args.devices}")
     cfg = config_lib.override(cfg, sets)
     out = train.train(cfg, run_dir=args.run, resume=args.resume, restart=args.restart,
-                      generate_data=not args.no_generate, draw_curves=False)
+                      generate_data=not args.no_generate)
     from egp_jax import viz  # the caller draws: the library's train() imports no pictures
     from egp_jax.training import runs
 

@@ -22,7 +22,10 @@ import signal
 import tempfile
 from typing import Iterator
 
-__all__ = ["append_line", "atomic_path", "atomic_write_bytes", "atomic_write_text", "fault_point", "fsync_path"]
+__all__ = [
+    "append_line", "atomic_path", "atomic_write_bytes", "atomic_write_text", "fault_point", "fsync_path",
+    "stale_temporaries",
+]
 
 FAULT_ENV = "EGP_FAULT_AT"
 _fault_hits: dict[str, int] = {}
@@ -82,6 +85,15 @@ def atomic_path(path: str | pathlib.Path) -> Iterator[pathlib.Path]:
         tmp.unlink(missing_ok=True)
         raise
     _fsync_dir(path.parent)
+
+
+def stale_temporaries(folder: str | pathlib.Path) -> list[pathlib.Path]:
+    """The temporary files `atomic_path` left in `folder` when its process was killed before the
+    rename (`.<name>.<random>.tmp`): never part of any file, safe to remove."""
+    folder = pathlib.Path(folder)
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.glob(".*.tmp") if p.is_file() and p.name.count(".") >= 3)
 
 
 def atomic_write_bytes(path: str | pathlib.Path, data: bytes) -> None:

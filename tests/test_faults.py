@@ -94,6 +94,8 @@ def _assert_same_checkpoints(a: dict, b: dict) -> None:
 def reference(data_dir, tmp_path_factory) -> pathlib.Path:
     run_dir = tmp_path_factory.mktemp("runs") / "reference"
     _train(data_dir, run_dir)
+    png = (run_dir / runs.CURVES_FILE).read_bytes()  # `egp train` draws the curves after training
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
     return run_dir
 
 

@@ -4,6 +4,7 @@ import gc
 import json
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -16,7 +17,7 @@ import numpy as np
 import optax
 import pytest
 
-from egp_jax import compiled
+from egp_jax import compiled, errors
 from egp_jax import config as config_lib
 from egp_jax import presets as configs
 from egp_jax.config import OptimConfig
@@ -201,8 +202,7 @@ def test_run_folder(full_run, data_dir):
     problem, info = checkpoint.verify(run_dir / checkpoint.BEST_DIR / str(best_step))
     assert problem is None and info["score"] == pytest.approx(best_spl)
     assert out["best"]["step"] == best_step
-    png = (run_dir / runs.CURVES_FILE).read_bytes()
-    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
+    assert not (run_dir / runs.CURVES_FILE).exists()  # train() draws nothing: its callers do (the CLI, tests/test_faults.py)
 
 
 def test_final_submission_scores_as_reported(full_run):
@@ -292,6 +292,57 @@ def test_existing_run_needs_resume(full_run, data_dir):
     run_dir, _ = full_run
     with pytest.raises(ValueError, match="--resume"):
         train.train(tiny_config(data_dir), run_dir=run_dir, progress=False)
+
+
+def _files(root: pathlib.Path) -> dict[str, bytes]:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_restart_moves_the_previous_run_aside_whole_and_starts_over(full_run, data_dir, tmp_path):
+    run_dir = tmp_path / "run"
+    shutil.copytree(full_run[0], run_dir)
+    before = _files(run_dir)
+    out = train.train(tiny_config(data_dir, num_iterations=2), run_dir=run_dir, restart=True, progress=False)
+    (aside,) = (run_dir / runs.RESTARTED_DIR).iterdir()
+    assert _files(aside) == before  # every file of the previous run, unchanged: nothing deleted
+    assert out["steps_run"] == 2 and [e["step"] for e in _events(run_dir) if e["event"] == "start"] == [0]
+    assert checkpoint.checkpoint_steps(run_dir)[checkpoint.LATEST_DIR] == [2]
+
+
+def test_a_torn_log_line_is_kept_aside_by_a_resume_never_silently_dropped(full_run, data_dir, tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    shutil.copytree(full_run[0], run_dir)
+    good = _events(run_dir)
+    with open(run_dir / runs.METRICS_FILE, "a") as f:
+        f.write('{"event": "train", "st')  # a write torn by a kill
+    with pytest.warns(runs.MetricsLogWarning, match=f"line {len(good) + 1} is not a metrics event"):
+        assert runs.read_events(run_dir) == good
+    train.train(tiny_config(data_dir), run_dir=run_dir, resume=True, progress=False)  # at its end: re-evaluates
+    (kept,) = [json.loads(line) for line in (run_dir / runs.BAD_LINES_FILE).read_text().splitlines()]
+    assert (kept["line"], kept["text"]) == (len(good) + 1, '{"event": "train", "st')
+    assert "kept aside" in capsys.readouterr().err
+    assert runs.scan_events(run_dir)[1] == []  # the log itself holds events only
+    assert _comparable(_events(run_dir)) == _comparable(good)
+
+
+def test_resume_refuses_checkpoints_orbax_cannot_read_and_changes_nothing(data_dir, tmp_path):
+    """The `features="auto"` data folder regenerated with another feature size: the same config,
+    parameters of another shape. No checkpoint restores; the refusal names each step and
+    orbax's reason, and the folder is byte-identical afterwards."""
+    data = tmp_path / "synth_small"
+    shutil.copytree(data_dir, data)
+    run_dir = tmp_path / "run"
+    train.train(tiny_config(data, num_iterations=4), run_dir=run_dir, progress=False)
+    from egp_jax.env import synth
+
+    synth.generate(data, seed=0, size="small", feature_size=32, progress=False)
+    before = _files(run_dir)
+    with pytest.raises(errors.RunFolderError) as refusal:
+        train.train(tiny_config(data, num_iterations=4), run_dir=run_dir, resume=True, progress=False)
+    message = str(refusal.value)
+    assert "step 4: " in message and "step 2: " in message and message.count("orbax cannot restore") == 2, message
+    assert "Nothing was changed" in message and "--restart" in message
+    assert _files(run_dir) == before
 
 
 def test_an_unknown_selection_metric_is_refused_before_anything_is_written(data_dir, tmp_path):

@@ -42,8 +42,7 @@ from egp_jax.training import parallel
 from egp_jax.training.runs import (
     BAD_LINES_FILE,
     CONFIG_FILE,
-    CURVES_FILE,
-    METRICS_FILE,
+        METRICS_FILE,
     RESTARTED_DIR,
     eval_key,
     read_events,
@@ -58,7 +57,7 @@ from egp_jax.training.state import (
     effective_config,
     fresh_train_state,
     make_agent,
-    make_train_step,
+    make_compacting_train_step,
 )
 
 BEST_SPLIT = "val_unseen"  # the best checkpoint is chosen on this split when it is evaluated
@@ -69,7 +68,7 @@ SELECT_METRICS = config_lib.SELECT_METRICS  # the valid `Config.select_metric`s 
 RESUMABLE_CHANGES = (
     "num_iterations", "eval_every", "log_every", "checkpoint_every", "max_checkpoints", "devices",
     "eval_batch_size", "data.max_eval_episodes", "data.eval_splits",
-    "rollout.early_exit", "rollout.remat_decisions", "rollout.capacity_chunks",
+    "rollout.early_exit", "rollout.remat_decisions", "rollout.capacity_chunks", "rollout.compaction",
 )
 
 
@@ -180,7 +179,6 @@ def train(
     generate_data: bool = True,
     progress: bool = True,
     restart: bool = False,
-    draw_curves: bool = True,
 ) -> dict:
     """Trains `cfg` into a run folder and evaluates it (not jittable); see the module docstring.
 
@@ -224,6 +222,8 @@ def train(
     train_state, start, best = _restore(cfg, dataset, run_dir, mesh, resume)
     # Nothing was written so far: the folder is changed only once the run can go on.
     run_dir.mkdir(parents=True, exist_ok=True)
+    for tmp in fileio.stale_temporaries(run_dir):  # a killed write's temporary file, never a whole one
+        tmp.unlink()
     fileio.atomic_write_text(run_dir / CONFIG_FILE, config_lib.to_json(cfg))
     _cut_log(run_dir, start)
     ckpts = checkpoint_lib.RunCheckpoints(run_dir, cfg.max_checkpoints)
@@ -235,7 +235,7 @@ def train(
         train_state = _step_loop(cfg, dataset, mesh, train_state, start, hooks)
     finally:
         hooks.close()
-    return _finish(cfg, dataset, run_dir, mesh, train_state, start, hooks, draw_curves)
+    return _finish(cfg, dataset, run_dir, mesh, train_state, start, hooks)
 
 
 def _open_run(cfg: Config, run_dir: pathlib.Path, resume: bool, restart: bool, generate_data: bool,
@@ -344,7 +344,7 @@ def _step_loop(cfg: Config, dataset: Dataset, mesh: jax.sharding.Mesh, train_sta
     num_train = len(train_set) if cfg.data.max_train_episodes is None else min(
         len(train_set), cfg.data.max_train_episodes)
     sim_params = parallel.replicate(dataset.sim_params, mesh)
-    step_fn = make_train_step(hooks.agent, cfg.rollout, cfg.optim, mesh)
+    step_fn = hooks.step_fn = make_compacting_train_step(hooks.agent, cfg.rollout, cfg.optim, mesh)
     for step in range(start, cfg.num_iterations):
         batch = parallel.shard_batch(train_set.batch(batch_indices(cfg.seed, step, num_train, cfg.batch_size)), mesh)
         train_state, metrics = step_fn(train_state, sim_params, batch)
@@ -368,6 +368,7 @@ class _Hooks:
         self.window = _Window()
         self.compile_s: float | None = None
         self.last_results: dict[str, evaluate.SplitResult] | None = None
+        self.step_fn = None  # the train step (`_step_loop`): its compaction counters go into the train events
 
     def log(self, event: dict) -> None:
         fileio.append_line(self.events_path, json.dumps(event, sort_keys=True))
@@ -380,6 +381,8 @@ class _Hooks:
             self.compile_s = time.perf_counter() - window.start
             window.start, window.untimed = time.perf_counter(), len(window.metrics)  # throughput excludes the compile
             self.log({"event": "compile", "step": done, "time": time.time(), "compile_s": self.compile_s})
+        if self.step_fn is not None:
+            window.start += self.step_fn.take_compile_seconds()  # so do later compacted variants' compiles
         self.bar.update(1)
         last = done == cfg.num_iterations
         if window.metrics and (done % cfg.log_every == 0 or last):
@@ -395,7 +398,7 @@ class _Hooks:
     def end_window(self, done: int) -> None:
         summary = self.window.summary(self.cfg.batch_size)
         self.log({"event": "train", "step": done, "time": time.time(), "elapsed_s": time.perf_counter() - self.t0,
-                  **summary})
+                  **summary, **(self.step_fn.log_fields() if self.step_fn is not None else {})})
         self.postfix.update(loss=f"{summary['loss']:.3f}", eps=f"{summary['episodes_per_s']:.1f}")
         self.bar.set_postfix(self.postfix)
         self.window = _Window()
@@ -424,18 +427,15 @@ class _Hooks:
 
 
 def _finish(cfg: Config, dataset: Dataset, run_dir: pathlib.Path, mesh: jax.sharding.Mesh, train_state: TrainState,
-            start: int, hooks: _Hooks, draw_curves: bool) -> dict:
-    """The final evaluation's files, the random reference, the learning curves and the summary."""
+            start: int, hooks: _Hooks) -> dict:
+    """The final evaluation's files, the random reference and the summary (the caller draws the
+    learning curves: `egp_jax.viz.plot_learning_curves`, as the CLI does)."""
     train_seconds = time.perf_counter() - hooks.t0
     last_results = hooks.last_results
     if last_results is None:  # resumed at the end: evaluate what was restored
         last_results = _evaluate(hooks.agent, cfg, train_state, dataset, mesh, hooks.key)
     files = {split: evaluate.write_result(result, run_dir / "eval", "final") for split, result in last_results.items()}
     reference = _reference_results(cfg, dataset, hooks.key)
-    if draw_curves:
-        from egp_jax import viz  # matplotlib is imported only to draw
-
-        viz.plot_learning_curves(hooks.events_path, run_dir / CURVES_FILE)
     final = {split: r.summary for split, r in last_results.items()}
     table = {**final, **{f"random:{k}": v for k, v in reference.items()}}
     best = hooks.best

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from egp_jax import compiled, provenance
+from egp_jax import compiled, provenance, viz
 from egp_jax import config as config_lib
 from egp_jax import presets as configs
 from egp_jax.agent.networks import PolicyKind
@@ -99,6 +99,7 @@ def train_to_convergence(cfg: Config, run_dir: pathlib.Path, budget: Budget, pro
         last_eval = max([e["step"] for e in events if e.get("event") == "eval"], default=0)
         if last_eval < iterations or not (run_dir / "eval").is_dir():
             train.train(cfg, run_dir=run_dir, resume=True, progress=progress)
+            viz.plot_learning_curves(run_dir / runs.METRICS_FILE, run_dir / runs.CURVES_FILE)
         curve = eval_curve(runs.read_events(run_dir))
         if converged(curve, split, cfg.select_metric):
             return {"converged": True, "iterations": iterations, "seconds": time.time() - start}
