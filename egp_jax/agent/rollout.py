@@ -6,7 +6,9 @@
   hand-written VJP (`_batch_route_updates`), optionally in groups of growing graph capacity
   (`RolloutConfig.capacity_chunks`). Greedy rollouts run each episode's decisions as a
   `lax.while_loop` that stops once the episode (under vmap: every episode) has ended
-  (`rollout_episode`).
+  (`rollout_episode`). A sampled rollout may also be compacted (`Compaction`): at the groups'
+  boundaries the episodes still running are gathered into fewer rows, and later groups run on
+  those only.
 * `rollout_stream`: greedy, continuous batching: a batch of episodes through fewer slots, a slot
   starting the next episode as soon as its own ends (as evaluation runs it).
 
@@ -15,6 +17,7 @@ Every driver gives the same outputs (tested) and, where differentiable, the same
 """
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -50,11 +53,60 @@ from egp_jax.planning.graph import PlannerGraph
 from egp_jax.planning.masking import LARGE_NEGATIVE, masked_log_softmax
 
 __all__ = [
-    "Mode", "RankerRecord", "RolloutConfig", "RolloutOutput", "imitation_loss", "init_params", "ranker_loss",
-    "rollout", "rollout_episode", "rollout_stream",
+    "Compaction", "CompactionReport", "Mode", "RankerRecord", "RolloutConfig", "RolloutOutput", "compacts",
+    "imitation_loss", "init_params", "ranker_loss", "rollout", "rollout_episode", "rollout_stream",
 ]
 
 Params = Any
+
+
+@dataclasses.dataclass(frozen=True)
+class Compaction:
+    """How many rows each decision group of a compacted sampled rollout holds (static: one
+    compiled program per `Compaction`).
+
+    The batch's B rows are split into `shards` consecutive blocks of B / `shards` rows (one per
+    device of a data-parallel mesh, so that no row moves between devices); group g holds
+    `rows[g]` rows of each block, `rows[0]` all of them. Where a group holds fewer rows than the
+    one before, the episodes of each block still running at its first decision are gathered into
+    its rows first (in batch order), and the rest of the block's rows are padding (finished
+    episodes, whose decisions are no-ops). A block with more running episodes than the group's
+    rows overflows: `CompactionReport.overflow`, and that rollout's outputs are not to be used.
+    """
+
+    rows: tuple[int, ...]  # [G] rows per block in each decision group, non-increasing
+    shards: int = 1
+
+    def check(self, batch_size: int, num_groups: int) -> None:
+        """Raises ValueError unless the plan fits a batch of `batch_size` and `num_groups` groups."""
+        if self.shards < 1 or batch_size % self.shards:
+            raise ValueError(f"compaction: {self.shards} shards do not split a batch of {batch_size}")
+        block = batch_size // self.shards
+        rows = self.rows
+        if len(rows) != num_groups or rows[0] != block or any(r < 1 for r in rows) \
+                or any(b > a for a, b in zip(rows, rows[1:])):
+            raise ValueError(f"compaction rows {rows}: need {num_groups} non-increasing counts in [1, {block}], "
+                             f"the first {block} (the batch of {batch_size} in {self.shards} block(s))")
+
+    def scanned(self, config: RolloutConfig, max_degree: int) -> int:
+        """Decisions the rollout scans (every row of every group's decisions, padding included)."""
+        return sum(self.shards * r * (end - first)
+                   for r, (first, end, _, _) in zip(self.rows, config.decision_chunks(max_degree)))
+
+
+@struct.dataclass
+class CompactionReport:
+    """What a compacted rollout reports about its batch (`Compaction`)."""
+
+    running: jax.Array  # [G] int32 the most episodes of one block running at each group's first decision
+    overflow: jax.Array  # [] bool some block had more running episodes than its group's rows
+
+
+def compacts(agent: Agent, config: RolloutConfig, sim_params: SimParams) -> bool:
+    """Whether the sampled rollout of `config` can be compacted: it runs the batch-level route
+    updates (`rollout`) in more than one decision group."""
+    return (config.early_exit and config.num_route_updates > 0
+            and len(config.decision_chunks(sim_params.max_degree)) > 1)
 
 
 @struct.dataclass
@@ -77,6 +129,7 @@ class RolloutOutput:
     num_invalid_steps: jax.Array  # [B] int32 simulator steps refused (must be 0)
     ranker: RankerRecord | None = None  # fields [B, T, ...]: the top-K ranker's scores and targets, where recorded
     target_hops: jax.Array | None = None  # [B, T] int32 hops of each target's known route (the jitted drivers)
+    compaction: CompactionReport | None = None  # where the rollout ran with a `Compaction`
 
 
 def _fill_after_end(records: DecisionRecord, num_steps: jax.Array, graph: PlannerGraph) -> DecisionRecord:
@@ -123,9 +176,10 @@ def rollout_episode(
 
 def rollout(
     agent: Agent, params: Params, config: RolloutConfig, sim_params: SimParams,
-    batch: EpisodeBatch, key: jax.Array, mode: Mode,
+    batch: EpisodeBatch, key: jax.Array, mode: Mode, compaction: Compaction | None = None,
 ) -> RolloutOutput:
-    """Rolls out a batch of episodes (vmapped). Jittable with `agent`, `config`, `mode` static.
+    """Rolls out a batch of episodes (vmapped). Jittable with `agent`, `config`, `mode` and
+    `compaction` static.
 
     A sampled rollout with `config.early_exit` scans the decisions over the batch and runs each
     decision's route updates at batch level, only as many rounds as the batch needs
@@ -135,10 +189,16 @@ def rollout(
     Args:
       batch: an EpisodeBatch with a leading [B] axis.
       key: a `jax.random.key`; split per episode.
+      compaction: the decision groups' rows (`Compaction`; a sampled rollout for which
+        `compacts` holds): the outputs are those of the rollout without it unless
+        `RolloutOutput.compaction.overflow` is set.
     """
     keys = jax.random.split(key, batch.scan.shape[0])
+    if compaction is not None and not (mode is Mode.SAMPLE and compacts(agent, config, sim_params)):
+        raise ValueError("compaction applies to sampled rollouts with batch-level route updates in several "
+                         "decision groups (`compacts`)")
     if mode is Mode.SAMPLE and config.early_exit and config.num_route_updates > 0:
-        return _rollout_batch_updates(agent, params, config, sim_params, batch, keys)
+        return _rollout_batch_updates(agent, params, config, sim_params, batch, keys, compaction)
     carry, records = jax.vmap(
         lambda e, k: rollout_episode(agent, params, config, sim_params, e, k, mode)
     )(batch, keys)
@@ -147,13 +207,23 @@ def rollout(
 
 def _rollout_batch_updates(
     agent: Agent, params: Params, config: RolloutConfig, sim_params: SimParams,
-    batch: EpisodeBatch, keys: jax.Array,
+    batch: EpisodeBatch, keys: jax.Array, compaction: Compaction | None = None,
 ) -> RolloutOutput:
     """The sampled `rollout`, decisions scanned over the batch (a scan of vmapped decisions is
-    the vmapped scan of `rollout_episode`), with the route updates taken out of the vmap."""
+    the vmapped scan of `rollout_episode`), with the route updates taken out of the vmap.
+
+    With `compaction`, each group whose rows shrink starts by gathering the running episodes
+    (their carries, episodes and instruction encodings) into its rows, a differentiable gather
+    per block. A finished episode's later decisions record its `inactive_record` and change
+    nothing but its key, which no output reads, so a group's records of the rows it leaves out
+    are the `inactive_record` of their last carry, and their outputs that carry's (`_retire`);
+    the records the groups computed are scattered back to batch order at the end. Every
+    output, the loss and its gradient are those of the uncompacted rollout (tested).
+    """
     text, h0, c0 = encode_batch(agent, params, batch)
     chunks = config.decision_chunks(sim_params.max_degree)
     full_nodes, full_edges = config.capacity(sim_params.max_degree)
+    batch_size = batch.scan.shape[0]
     carry = jax.vmap(lambda e, h, c, k: start_episode(agent, config, sim_params, e, h, c, k, chunks[0][2:]))(
         batch, h0, c0, keys)
 
@@ -162,23 +232,114 @@ def _rollout_batch_updates(
 
     decide_batch = _remat(config, jax.vmap(decide_one, in_axes=(0, None, 0, 0)))
 
-    def step_fn(carry: EpisodeCarry, step: jax.Array):
-        carry, record, pending = decide_batch(carry, step, batch, text)
-        # After the last decision the decoder state feeds no output: no updates.
-        pending = pending._replace(update=pending.update & (step < config.max_decisions - 1))
-        decoder = _batch_route_updates(agent, params, text, batch.token_mask, sim_params, carry.decoder, pending)
-        return carry._replace(decoder=decoder), record
+    def group_step(episodes: EpisodeBatch, episode_text: jax.Array):
+        def step_fn(carry: EpisodeCarry, step: jax.Array):
+            carry, record, pending = decide_batch(carry, step, episodes, episode_text)
+            # After the last decision the decoder state feeds no output: no updates.
+            pending = pending._replace(update=pending.update & (step < config.max_decisions - 1))
+            decoder = _batch_route_updates(
+                agent, params, episode_text, episodes.token_mask, sim_params, carry.decoder, pending)
+            return carry._replace(decoder=decoder), record
+        return step_fn
 
     def widen(carry: EpisodeCarry, nodes: int, edges: int) -> EpisodeCarry:
         return carry._replace(graph=jax.vmap(lambda g: graph_lib.pad(g, nodes, edges))(carry.graph))
 
+    def retire(retired, rows, carry):
+        return _retire(retired, rows, carry, full_nodes, ranker_template(agent, config, sim_params))
+
+    if compaction is not None:
+        compaction.check(batch_size, len(chunks))
+    shards = 1 if compaction is None else compaction.shards
+    block = batch_size // shards
+    episodes, episode_text = batch, text
+    rows = None  # [shards, r] each carried row's row in its block (`block`: padding); None: the batch itself
+    retired = None  # (records, outcomes) [B] of every row's latest carry once a group left rows out
+    running, overflow = [], jnp.zeros((), bool)
     parts = []
-    for first, end, nodes, edges in chunks:
-        carry, records = jax.lax.scan(step_fn, widen(carry, nodes, edges), jnp.arange(first, end))
-        parts.append(_pad_records(records, full_nodes))
-    records = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
-    carry = widen(carry, full_nodes, full_edges)
-    return _output(carry, jax.tree.map(lambda r: jnp.swapaxes(r, 0, 1), records))
+    for g, (first, end, nodes, edges) in enumerate(chunks):
+        if compaction is not None:
+            live = _split(~carry.sim_state.ended, shards)  # [shards, r]
+            count = jnp.sum(live.astype(jnp.int32), axis=1)
+            running.append(jnp.max(count))
+            size = compaction.rows[g]
+            if size < live.shape[1]:
+                overflow = overflow | jnp.any(count > size)
+                retired = retire(retired, rows, carry)
+                # Running rows first, in order; the rest of the group's rows are finished ones.
+                pos = jnp.argsort((~live).astype(jnp.int32), axis=1, stable=True)[:, :size].astype(jnp.int32)
+                own = jnp.broadcast_to(jnp.arange(live.shape[1], dtype=jnp.int32), live.shape) if rows is None else rows
+                rows = jnp.where(jnp.arange(size)[None, :] < count[:, None], jnp.take_along_axis(own, pos, axis=1), block)
+                carry, episodes, episode_text = _take_rows((carry, episodes, episode_text), pos)
+        carry, records = jax.lax.scan(group_step(episodes, episode_text), widen(carry, nodes, edges),
+                                      jnp.arange(first, end))
+        parts.append((rows, _pad_records(records, full_nodes)))
+    report = None if compaction is None else CompactionReport(running=jnp.stack(running), overflow=overflow)
+    if rows is None:  # every group held the whole batch
+        records = jax.tree.map(lambda *xs: jnp.concatenate(xs), *[r for _, r in parts])
+        carry = widen(carry, full_nodes, full_edges)
+        return _output(carry, jax.tree.map(lambda r: jnp.swapaxes(r, 0, 1), records)).replace(compaction=report)
+    after, outcome = retire(retired, rows, carry)
+    columns = []
+    for group_rows, records in parts:
+        records = jax.tree.map(lambda r: jnp.swapaxes(r, 0, 1), records)  # [r, T_g, ...]
+        if group_rows is not None:
+            filled = jax.tree.map(lambda a, r: jnp.broadcast_to(a[:, None], (batch_size, *r.shape[1:])), after, records)
+            records = _put_rows(filled, group_rows, records)
+        columns.append(records)
+    records = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1), *columns)
+    return _assemble(outcome, records).replace(compaction=report)
+
+
+class _Outcome(NamedTuple):
+    """What a rollout's outputs take from an episode's final carry ([B] leading axis)."""
+
+    trajectory: Trajectory
+    graph_overflow: jax.Array
+    num_dropped: jax.Array
+    num_invalid_steps: jax.Array
+
+
+def _outcome(carry: EpisodeCarry) -> _Outcome:
+    return _Outcome(trajectory=carry.trajectory, graph_overflow=carry.graph.overflow,
+                    num_dropped=carry.graph.num_dropped, num_invalid_steps=carry.sim_state.num_invalid_steps)
+
+
+def _split(x: jax.Array, shards: int) -> jax.Array:
+    """[R, ...] -> [shards, R / shards, ...]: the rows of each block."""
+    return x.reshape(shards, x.shape[0] // shards, *x.shape[1:])
+
+
+def _merge(x: jax.Array) -> jax.Array:
+    """[shards, r, ...] -> [shards * r, ...]."""
+    return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
+
+
+def _take_rows(tree, pos: jax.Array):
+    """Every leaf's rows [R, ...] at positions `pos` [shards, r] within each block -> [shards * r, ...]
+    (a gather per block: blocks sharded over devices stay on theirs)."""
+    shards = pos.shape[0]
+    return jax.tree.map(lambda x: _merge(jax.vmap(lambda xs, p: xs[p])(_split(x, shards), pos)), tree)
+
+
+def _put_rows(buffer, rows: jax.Array, tree):
+    """`buffer`'s rows [B, ...] with those at `rows` [shards, r] within each block (an index past
+    the block: none) set to `tree`'s [shards * r, ...]."""
+    shards = rows.shape[0]
+
+    def put(buf, value):
+        return _merge(jax.vmap(lambda b, i, v: b.at[i].set(v, mode="drop"))(
+            _split(buf, shards), rows, _split(value, shards)))
+
+    return jax.tree.map(put, buffer, tree)
+
+
+def _retire(retired, rows: jax.Array | None, carry: EpisodeCarry, max_nodes: int, ranker: RankerRecord | None):
+    """`retired` (each row's `inactive_record` at `max_nodes` slots and its `_Outcome`, [B]) with
+    the carried rows' (`rows`, see `_put_rows`; None: the carry is the batch) replaced by their
+    current carry's: what a row records and outputs once no later group holds it."""
+    mine = (_pad_records(jax.vmap(lambda g: inactive_record(g, ranker))(carry.graph), max_nodes), _outcome(carry))
+    return mine if rows is None else _put_rows(retired, rows, mine)
 
 
 def _pad_records(records: DecisionRecord, max_nodes: int) -> DecisionRecord:
@@ -258,12 +419,16 @@ def _batch_route_updates(agent: Agent, params: Params, text: jax.Array, token_ma
 
 
 def _output(carry: EpisodeCarry, records: DecisionRecord) -> RolloutOutput:
+    return _assemble(_outcome(carry), records)
+
+
+def _assemble(outcome: _Outcome, records: DecisionRecord) -> RolloutOutput:
     return RolloutOutput(
-        trajectory=carry.trajectory, logits=records.logits, action_mask=records.action_mask,
+        trajectory=outcome.trajectory, logits=records.logits, action_mask=records.action_mask,
         action=records.action, target=records.target, active=records.active, stop=records.stop,
         num_nodes=records.num_nodes, route_hops=records.route_hops, action_added=records.action_added,
-        graph_overflow=carry.graph.overflow, num_dropped=carry.graph.num_dropped,
-        stopped=jnp.any(records.stop, axis=1), num_invalid_steps=carry.sim_state.num_invalid_steps,
+        graph_overflow=outcome.graph_overflow, num_dropped=outcome.num_dropped,
+        stopped=jnp.any(records.stop, axis=1), num_invalid_steps=outcome.num_invalid_steps,
         ranker=records.ranker, target_hops=records.target_hops,
     )
 

@@ -96,6 +96,13 @@ class RolloutConfig:
     world's largest degree (weight 1.0; 0.0 otherwise: with every candidate kept the ranking
     changes nothing). The local agent's loss already is this one; it never adds the term.
 
+    `compaction` runs training's rollout compacted: at each boundary of those groups where the
+    batch has fewer episodes still running, they are gathered into fewer rows and the later
+    groups run on those only, in one of a few compiled variants chosen from recent steps; a step
+    whose running episodes do not fit runs again wider (`egp_jax.training.state.
+    CompactingTrainStep`, `rollout.Compaction`). The same steps, outputs and gradients (tested):
+    an execution setting, as `capacity_chunks`.
+
     `remat_decisions` rematerialises each sampled decision in the backward pass
     (`jax.checkpoint`): reverse mode then keeps a decision's inputs only, not its intermediates,
     and recomputes it, trading step time for memory where memory bounds the batch (a GPU);
@@ -115,6 +122,7 @@ class RolloutConfig:
     capacity_chunks: int = 1
     max_jump_hops: int | None = None
     ranker_loss: float | None = None
+    compaction: bool = False
 
     def ranker_weight(self, policy: PolicyKind, max_degree: int) -> float:
         """The weight of the top-K ranker's loss for `policy` in a world of degree `max_degree`

@@ -13,11 +13,19 @@ Reproducibility: the episodes of step `s` depend only on `(seed, s)` (`batch_ind
 permutation per epoch drawn from `(seed, epoch)`), and the rollout key of step `s` is split from
 the key carried in the `TrainState`. A run resumed from its checkpoint at step `s` therefore
 replays exactly the steps an uninterrupted run takes (`egp_jax.training.train`).
+
+Batch compaction (`RolloutConfig.compaction`, `CompactingTrainStep`): the same step, its later
+decision groups run on the episodes still running only, in one of a few compiled variants
+chosen on the host; a step whose running episodes do not fit its variant runs again, wider, so
+every step computes what `train_step` computes.
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
+import math
+import time
 from typing import Any
 
 import jax
@@ -28,7 +36,7 @@ from flax import struct
 
 from egp_jax.agent import rollout
 from egp_jax.agent.networks import Agent
-from egp_jax.agent.rollout import Mode, RolloutConfig
+from egp_jax.agent.rollout import Compaction, CompactionReport, Mode, RolloutConfig
 from egp_jax.compiled import per_model_cache
 from egp_jax.config import Config, OptimConfig
 from egp_jax.env.dataset import Dataset
@@ -137,10 +145,21 @@ def train_step(
 ) -> tuple[TrainState, StepMetrics]:
     """One update: student-forced rollout, imitation loss, gradient, optax update. Jittable
     with `agent`, `rollout_config`, `optimizer` bound (see `make_train_step`)."""
+    new_state, metrics, _ = compacted_train_step(agent, rollout_config, optimizer, None, train_state, sim_params, batch)
+    return new_state, metrics
+
+
+def compacted_train_step(
+    agent: Agent, rollout_config: RolloutConfig, optimizer: optax.GradientTransformation,
+    compaction: Compaction | None, train_state: TrainState, sim_params: SimParams, batch: EpisodeBatch,
+) -> tuple[TrainState, StepMetrics, CompactionReport | None]:
+    """`train_step` with its rollout compacted by `compaction` (`rollout.Compaction`; None:
+    not compacted, no report). The state and metrics are `train_step`'s unless the report's
+    `overflow` is set. Jittable with the first four arguments bound."""
     key, rollout_key = jax.random.split(train_state.key)
 
     def loss_fn(params):
-        out = rollout.rollout(agent, params, rollout_config, sim_params, batch, rollout_key, Mode.SAMPLE)
+        out = rollout.rollout(agent, params, rollout_config, sim_params, batch, rollout_key, Mode.SAMPLE, compaction)
         weight = rollout_config.ranker_weight(agent.config.policy, sim_params.max_degree)
         return rollout.imitation_loss(out, weight), out
 
@@ -159,7 +178,7 @@ def train_step(
         ranker_loss=rollout.ranker_loss(out),
     )
     new_state = TrainState(step=train_state.step + 1, params=params, opt_state=opt_state, key=key)
-    return new_state, metrics
+    return new_state, metrics, out.compaction
 
 
 def make_train_step(
@@ -181,6 +200,174 @@ def _jitted_train_step(agent: Agent, rollout_config: RolloutConfig, optim: Optim
         return jax.jit(fn)
     rep, shard = parallel.replicated_sharding(mesh), parallel.batch_sharding(mesh)
     return jax.jit(fn, in_shardings=(rep, rep, shard), out_shardings=(rep, rep))
+
+
+def make_compacting_train_step(
+    agent: Agent, rollout_config: RolloutConfig, optim: OptimConfig, mesh: jax.sharding.Mesh | None = None,
+) -> "CompactingTrainStep":
+    """The train step as training runs it: `make_train_step`'s, compacted where
+    `rollout_config.compaction` is on (`CompactingTrainStep`); the same call, the same results."""
+    return CompactingTrainStep(agent, rollout_config, optim, mesh)
+
+
+class CompactingTrainStep:
+    """`make_train_step`'s step, `(train_state, sim_params, batch) -> (train_state, metrics)`,
+    with batch compaction (`rollout.Compaction`) where `rollout_config.compaction` is on and
+    the rollout compacts (`rollout.compacts`); otherwise it is `make_train_step`'s program.
+
+    Each step runs one compiled variant: the rows each decision group holds per block of the
+    batch (one block per device of `mesh`, so that compaction never moves an episode between
+    devices). The variant is chosen on the host from the running episodes of the last `window`
+    steps (every step's program reports them, exactly): each group gets the most any of those
+    steps had, rounded up to a ladder of `ladder` sizes per block, and a variant is compiled
+    only while fewer than `max_variants` are and it scans `min_saving` fewer decisions than the
+    narrowest compiled one that covers the same counts (else that one runs). The first
+    `min_history` steps run the uncompacted variant (every group holds the whole batch).
+
+    A step whose running episodes exceed its variant's rows (its program flags it) runs again
+    from the same state, batch and key with the narrowest compiled variant that must fit (the
+    counts up to the overflowing group are exact, and no later group runs more episodes), at
+    worst the uncompacted one, so every step returns what `train_step` returns (tested).
+    The call waits for each step's report (a host sync per step).
+
+    Counters: `steps`, `reruns`, `variant_steps` (steps run per variant, re-runs included),
+    `compile_s`; `log_fields` gives them for the training log.
+    """
+
+    def __init__(self, agent: Agent, rollout_config: RolloutConfig, optim: OptimConfig,
+                 mesh: jax.sharding.Mesh | None = None, *, window: int = 20, min_history: int = 2,
+                 ladder: int = 8, max_variants: int = 4, min_saving: float = 0.1):
+        self.agent, self.rollout_config, self.optim, self.mesh = agent, rollout_config, optim, mesh
+        self.shards = 1 if mesh is None else int(mesh.devices.size)
+        self.window, self.min_history, self.ladder = window, min_history, ladder
+        self.max_variants, self.min_saving = max_variants, min_saving
+        self.history: collections.deque[np.ndarray] = collections.deque(maxlen=window)
+        self.programs: dict[Compaction, Any] = {}
+        self.steps = self.reruns = 0
+        self.variant_steps: collections.Counter[Compaction] = collections.Counter()
+        self.compile_s = 0.0
+        self._extra_compile_s = 0.0  # compiles after the first one, not yet taken by `take_compile_seconds`
+        self._window_active = self._window_scanned = 0.0
+        self._plain = None
+
+    def enabled(self, sim_params: SimParams) -> bool:
+        """Whether steps are compacted: the config asks for it and its rollout compacts."""
+        return self.rollout_config.compaction and rollout.compacts(self.agent, self.rollout_config, sim_params)
+
+    def __call__(self, train_state: TrainState, sim_params: SimParams, batch: EpisodeBatch
+                 ) -> tuple[TrainState, StepMetrics]:
+        if not self.enabled(sim_params):
+            if self._plain is None:
+                self._plain = make_train_step(self.agent, self.rollout_config, self.optim, self.mesh)
+            return self._plain(train_state, sim_params, batch)
+        batch_size = int(batch.scan.shape[0])
+        lengths = tuple(end - first for first, end, _, _ in self.rollout_config.decision_chunks(sim_params.max_degree))
+        plan = self.choose(batch_size, lengths)
+        args = (train_state, sim_params, batch)
+        while True:
+            new_state, metrics, report = self._program(plan, args)(*args)
+            running, overflow = (np.asarray(x) for x in jax.device_get((report.running, report.overflow)))
+            self.variant_steps[plan] += 1
+            self._window_scanned += plan.scanned(self.rollout_config, sim_params.max_degree)
+            if not overflow:
+                break
+            self.reruns += 1
+            plan = self._covering(batch_size, self._must_fit(plan, running), lengths)
+        self.record(running)
+        self.steps += 1
+        self._window_active += float(metrics.decisions_per_episode) * batch_size
+        return new_state, metrics
+
+    # -- variant choice ---------------------------------------------------------------------
+
+    def full(self, batch_size: int, groups: int) -> Compaction:
+        """The uncompacted variant: every group holds the whole batch."""
+        return Compaction((batch_size // self.shards,) * groups, self.shards)
+
+    def _cost(self, plan: Compaction, lengths: tuple[int, ...]) -> int:
+        return sum(r * n for r, n in zip(plan.rows, lengths))
+
+    def rung(self, count: int, block: int) -> int:
+        """`count` rows rounded up to the ladder of sizes per block: `block * k / ladder` rows,
+        rounded up, for k = 1 ... `ladder`."""
+        return min(s for s in (math.ceil(block * k / self.ladder) for k in range(1, self.ladder + 1)) if s >= count)
+
+    def record(self, running) -> None:
+        """Adds a step's running episodes per group ([G], most of one block) to the history the
+        variants are chosen from."""
+        self.history.append(np.asarray(running))
+
+    def choose(self, batch_size: int, lengths: tuple[int, ...]) -> Compaction:
+        """The variant of the next step for a batch of `batch_size` and decision groups of
+        `lengths` decisions (see the class docstring)."""
+        if len(self.history) < self.min_history:
+            return self.full(batch_size, len(lengths))
+        block = batch_size // self.shards
+        need = np.max(np.stack(list(self.history)), axis=0)
+        wanted = Compaction(tuple([block] + [self.rung(int(c), block) for c in need[1:]]), self.shards)
+        covering = self._covering(batch_size, wanted.rows, lengths)
+        if wanted in self.programs or len(self.programs) >= self.max_variants:
+            return covering
+        saves = self._cost(wanted, lengths) <= (1.0 - self.min_saving) * self._cost(covering, lengths)
+        return wanted if saves else covering
+
+    def _must_fit(self, plan: Compaction, running: np.ndarray) -> tuple[int, ...]:
+        """Rows per group that the step `plan` overflowed must fit: its exact counts up to the
+        first overflowing group, that group's count for every later one."""
+        over = next(g for g, (c, r) in enumerate(zip(running, plan.rows)) if c > r)
+        return tuple(int(max(r, running[g] if g < over else running[over])) for g, r in enumerate(plan.rows))
+
+    def _covering(self, batch_size: int, rows: tuple[int, ...], lengths: tuple[int, ...]) -> Compaction:
+        """The compiled variant scanning the fewest decisions whose every group holds at least
+        `rows` (the uncompacted one where none is compiled)."""
+        fits = [c for c in self.programs if all(a >= b for a, b in zip(c.rows, rows))]
+        return min(fits, key=lambda c: self._cost(c, lengths)) if fits else self.full(batch_size, len(rows))
+
+    def _program(self, plan: Compaction, args: tuple):
+        if plan not in self.programs:
+            since = time.perf_counter()
+            jitted = _jitted_compacted_step(self.agent, self.rollout_config, self.optim, self.mesh, plan)
+            self.programs[plan] = jitted.lower(*args).compile()
+            seconds = time.perf_counter() - since
+            if len(self.programs) > 1:
+                self._extra_compile_s += seconds
+            self.compile_s += seconds
+        return self.programs[plan]
+
+    # -- reporting --------------------------------------------------------------------------
+
+    def take_compile_seconds(self) -> float:
+        """Seconds spent compiling variants after the first one since the last call (what a
+        throughput measurement leaves out, as it leaves out the first compile)."""
+        out, self._extra_compile_s = self._extra_compile_s, 0.0
+        return out
+
+    def log_fields(self) -> dict[str, Any]:
+        """The counters for a training log event: the variants run so far (rows per block of
+        each group, and steps), re-runs, and the fraction of the decisions scanned since the
+        last call that belong to running episodes. Empty where steps are not compacted."""
+        if not self.variant_steps:
+            return {}
+        scanned, active = self._window_scanned, self._window_active
+        self._window_scanned = self._window_active = 0.0
+        return {
+            "compaction_variants": {",".join(map(str, c.rows)): n for c, n in sorted(self.variant_steps.items(),
+                                                                                   key=lambda kv: kv[0].rows)},
+            "compaction_reruns": self.reruns,
+            "compaction_rerun_rate": self.reruns / max(self.steps, 1),
+            "compaction_compile_s": self.compile_s,
+            "running_decisions": active / scanned if scanned else None,
+        }
+
+
+@per_model_cache()
+def _jitted_compacted_step(agent: Agent, rollout_config: RolloutConfig, optim: OptimConfig, mesh,
+                           compaction: Compaction):
+    fn = functools.partial(compacted_train_step, agent, rollout_config, make_optimizer(optim), compaction)
+    if mesh is None:
+        return jax.jit(fn)
+    rep, shard = parallel.replicated_sharding(mesh), parallel.batch_sharding(mesh)
+    return jax.jit(fn, in_shardings=(rep, rep, shard), out_shardings=(rep, rep, rep))
 
 
 def effective_config(cfg: Config, dataset: Dataset) -> Config:

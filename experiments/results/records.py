@@ -35,7 +35,7 @@ def row_config(table: Table, row: Row, seed: int, data_dir: str | None = None) -
 FINGERPRINT_SKIP = (
     "num_iterations", "eval_every", "log_every", "checkpoint_every", "max_checkpoints", "devices",
     "eval_batch_size", "data.max_eval_episodes", "data.eval_splits", "data.data_dir", "agent.vocab_size",
-    "rollout.early_exit", "rollout.remat_decisions", "rollout.capacity_chunks",
+    "rollout.early_exit", "rollout.remat_decisions", "rollout.capacity_chunks", "rollout.compaction",
 )
 # Config fields added after rows were recorded, with the value every earlier run had: at that
 # value a field is left out of the fingerprint, so that adding a field keeps the records valid.
