@@ -199,13 +199,13 @@ def test_a_record_made_by_an_older_config_is_superseded_not_reported(finished, d
 
     table = results.get_table("tiny")
     records = results.Records(table, [tmp_path / "docs" / "tiny" / "results.json"])
-    old = records.data["seeds"]["tiny/seed0"]
-    fresh = dict(old, fingerprint=results.row_fingerprint(table, table.row("tiny"), 0, None), finished="2100-01-01")
+    old = records.seeds["tiny/seed0"]
+    fresh = old.replace(fingerprint=results.row_fingerprint(table, table.row("tiny"), 0, None), finished="2100-01-01")
     records.put(table.row("tiny"), 0, fresh)
     saved = json.loads((tmp_path / "docs" / "tiny" / "results.json").read_text())
     assert saved["seeds"]["tiny/seed0"]["finished"] == "2100-01-01"
     assert [r["fingerprint"] for r in saved["superseded"].values()] == ["made-by-an-old-config"]
-    assert [r["seed"] for r in results.Records(table, [tmp_path / "docs" / "tiny" / "results.json"]).current(
+    assert [r.seed for r in results.Records(table, [tmp_path / "docs" / "tiny" / "results.json"]).current(
         table.row("tiny"))] == [0]
 
 
@@ -289,15 +289,19 @@ def test_the_main_tables_fingerprints_are_stable():
         "e2e1e6c42ff59c31", "95a2c9154a910fe2"]
 
 
+def _record(row: str, seed: int, finished: str) -> "results.SeedRecord":
+    return results.SeedRecord(row=row, seed=seed, fingerprint="f", eval={}, finished=finished)
+
+
 def test_records_of_two_runners_merge_in_turn(tmp_path):
     """Two `Records` of one table, each writing in turn (in one process: the merge itself), keep
     each other's records: every write re-reads the file."""
     table = results.get_table("tiny")
     paths = [tmp_path / "docs" / "results.json", tmp_path / "runs" / "results.json"]
     first, second = results.Records(table, paths), results.Records(table, paths)
-    first.put(table.row("random"), 0, {"row": "random", "finished": "2026-01-01T00:00:00"})
-    second.put(table.row("tiny"), 0, {"row": "tiny", "finished": "2026-01-01T00:00:01"})
-    first.put(table.row("random"), 1, {"row": "random", "finished": "2026-01-01T00:00:02"})
+    first.put(table.row("random"), 0, _record("random", 0, "2026-01-01T00:00:00"))
+    second.put(table.row("tiny"), 0, _record("tiny", 0, "2026-01-01T00:00:01"))
+    first.put(table.row("random"), 1, _record("random", 1, "2026-01-01T00:00:02"))
     for path in paths:
         assert set(json.loads(path.read_text())["seeds"]) == {"random/seed0", "random/seed1", "tiny/seed0"}
 
@@ -320,7 +324,8 @@ RECORDS_WRITER = textwrap.dedent("""
         time.sleep(0.001)
     missing = 0
     for seed in range(count):
-        records.put(row, seed, {"row": row.name, "seed": seed, "finished": f"2026-01-01T00:{seed // 60:02d}:{seed % 60:02d}"})
+        records.put(row, seed, results.SeedRecord(row=row.name, seed=seed, fingerprint="f", eval={},
+                                                  finished=f"2026-01-01T00:{seed // 60:02d}:{seed % 60:02d}"))
         for path in paths:
             seen = json.loads(path.read_text())["seeds"]
             missing += sum(f"{row.name}/seed{s}" not in seen for s in range(seed + 1))
@@ -350,11 +355,11 @@ def test_records_of_two_processes_merge(tmp_path):
                 p.kill()
     assert [p.returncode for p in procs] == [0, 0], [err[-2000:] for _, err in outcomes]
     assert [int(out.split()[-1]) for out, _ in outcomes] == [0, 0]  # at no moment was a record dropped
-    expected = {f"{row}/seed{seed}": {"row": row, "seed": seed,
-                                      "finished": f"2026-01-01T00:{seed // 60:02d}:{seed % 60:02d}"}
+    expected = {f"{row}/seed{seed}": f"2026-01-01T00:{seed // 60:02d}:{seed % 60:02d}"
                 for row in ("random", "tiny") for seed in range(count)}
     for path in (tmp_path / "docs" / "results.json", tmp_path / "runs" / "results.json"):
-        assert json.loads(path.read_text())["seeds"] == expected, path
+        seeds = json.loads(path.read_text())["seeds"]
+        assert {k: r["finished"] for k, r in seeds.items()} == expected, path
 
 
 def test_the_jumps_off_diagnostic_adds_to_the_records_and_the_report(finished, data_dir, tmp_path):
@@ -387,10 +392,10 @@ def test_step_times_pair_every_row_with_the_reference(finished, data_dir):
     run_dir = base / "runs" / "tiny" / "tiny" / "seed0"
     out = results.measure_step_times([(table, tiny, run_dir), (table, twin, run_dir)], str(data_dir),
                                      reference=table.baseline, steps=2, rounds=2)
-    assert out["reference"] == "tiny" and set(out["rows"]) == {"tiny", "tiny_twin"}
-    assert out["rows"]["tiny"]["ratio"] == 1.0
+    assert out.reference == "tiny" and set(out.rows) == {"tiny", "tiny_twin"}
+    assert out.rows["tiny"].ratio == 1.0
     # One other row: the reference's rounds are exactly those it alternated with the twin, so the
     # twin's ratio is the quotient of the two medians (a ratio to anything else would not be).
-    twin, ref = out["rows"]["tiny_twin"], out["rows"]["tiny"]
-    assert twin["ratio"] == pytest.approx(twin["median_s"] / ref["median_s"], rel=1e-12)
-    assert (out["steps_per_round"], out["rounds"]) == (2, 2)
+    twin, ref = out.rows["tiny_twin"], out.rows["tiny"]
+    assert twin.ratio == pytest.approx(twin.median_s / ref.median_s, rel=1e-12)
+    assert (out.steps_per_round, out.rounds) == (2, 2)

@@ -51,6 +51,7 @@ from experiments.results.runner import (
     last_quarter_mean, measure_step_times, next_budget, run_reference_seed, run_trained_seed, train_to_convergence,
 )
 from experiments.results.report import difference, format_report, plot_curves, plot_table, summarize, write_report
+from experiments.results.schema import Provenance, SeedRecord, SplitResult, StepTimes, TableFile
 from experiments.results.driver import run_table
 from experiments.results.cli import main
 
@@ -92,4 +93,9 @@ __all__ = [
     "write_report",
     "run_table",
     "main",
+    "Provenance",
+    "SeedRecord",
+    "SplitResult",
+    "StepTimes",
+    "TableFile",
 ]

@@ -81,11 +81,11 @@ def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, o
                    for r in trained for s in range(r.seeds))
     # Measuring trains nothing but needs the data and the run folders, so `--report` never measures.
     if trained and not report_only and (
-            measure == "always" or (measure == "auto" and complete and "step_seconds" not in records.data)):
+            measure == "always" or (measure == "auto" and complete and records.step_times is None)):
         print(f"[{table.name}] measuring step times side by side", file=sys.stderr)
         runs_of = [(owner_of(r)[0], owner_of(r)[1], out / owner_of(r)[0].name / r.name / "seed0") for r in trained]
-        records.data["step_seconds"] = measure_step_times(runs_of, data_dir, reference=table.baseline)
-        records.save()
+        records.set_step_times(measure_step_times(runs_of, data_dir, reference=table.baseline))
     summary = write_report(table, records, dirs)
-    print((dirs[-1] / "table.md").read_text())
+    if progress:
+        print((dirs[-1] / "table.md").read_text())
     return summary

@@ -1,20 +1,20 @@
-"""What makes a seed's run that run (configs and fingerprints) and the records of finished seeds."""
+"""What makes a seed's run that run (configs and fingerprints) and the records of finished seeds
+(`Records`, over the typed file of `experiments.results.schema`)."""
 from __future__ import annotations
 
 import fcntl
 import hashlib
 import json
-import math
 import pathlib
-from typing import Any
 
 from egp_jax import config as config_lib
-from egp_jax import fileio, provenance
+from egp_jax import fileio
 from egp_jax import presets as configs
 from egp_jax.config import Config
+from experiments.results.schema import SCHEMA_VERSION, SeedRecord, StepTimes, TableFile
 from experiments.results.tables import Row, Table
 
-RECORD_VERSION = 1
+RECORD_VERSION = SCHEMA_VERSION  # the version `Records` writes (`schema.TableFile`)
 
 
 def row_config(table: Table, row: Row, seed: int, data_dir: str | None = None) -> Config:
@@ -64,29 +64,9 @@ def select_metric(table: Table) -> str:
     return found.pop() if found else "spl"
 
 
-machine = provenance.machine
-timestamp = provenance.timestamp
-
-
-def _finite(tree: Any) -> Any:
-    """`tree` with every NaN replaced by None (JSON has no NaN)."""
-    if isinstance(tree, dict):
-        return {k: _finite(v) for k, v in tree.items()}
-    if isinstance(tree, (list, tuple)):
-        return [_finite(v) for v in tree]
-    if isinstance(tree, float) and math.isnan(tree):
-        return None
-    return tree
-
-
-def _stamp(record: dict) -> str:
-    """When a seed record last changed: a diagnostic added later sets `updated`."""
-    return record.get("updated", record.get("finished", ""))
-
-
 class Records:
-    """A table's records: `{"table", "version", "seeds": {"<row>/seed<s>": record}, "step_seconds", ...}`,
-    kept identical in every file of `paths` (each written atomically).
+    """A table's records (`schema.TableFile`: the seeds' `SeedRecord`s, the superseded ones,
+    the step times), kept identical in every file of `paths` (each written atomically).
 
     Several runner processes may work on one table (`--only` one row each): every write takes
     a lock, re-reads the first file and merges, so that no process drops another's records.
@@ -94,59 +74,76 @@ class Records:
 
     def __init__(self, table: Table, paths: list[pathlib.Path]):
         self.table, self.paths = table, paths
-        self.data: dict[str, Any] = {"table": table.name, "version": RECORD_VERSION, "seeds": {}}
+        self.file = TableFile(table=table.name)
         self._merge(self._read())
 
-    def _read(self) -> dict | None:
+    def _read(self) -> TableFile | None:
         for path in self.paths:  # the first file that exists wins; the committed record comes first
             if path.is_file():
-                loaded = json.loads(path.read_text())
-                if loaded.get("table") != self.table.name:
-                    raise ValueError(f"{path}: holds table {loaded.get('table')!r}, not {self.table.name!r}")
+                loaded = TableFile.load(path)
+                if loaded.table != self.table.name:
+                    raise ValueError(f"{path}: holds table {loaded.table!r}, not {self.table.name!r}")
                 return loaded
         return None
 
-    def _merge(self, loaded: dict | None) -> None:
-        """Takes every seed record of `loaded` that is not here or finished later than ours."""
+    def _merge(self, loaded: TableFile | None) -> None:
+        """Takes every seed record of `loaded` that is not here or changed later than ours."""
         if loaded is None:
             return
-        for key, rec in loaded.get("seeds", {}).items():
-            mine = self.data["seeds"].get(key)
-            if mine is None or _stamp(rec) > _stamp(mine):
-                self.data["seeds"][key] = rec
-        for key, rec in loaded.get("superseded", {}).items():
-            self.data.setdefault("superseded", {}).setdefault(key, rec)
-        for key, value in loaded.items():
-            if key not in ("seeds", "summary", "superseded") and key not in self.data:
-                self.data[key] = value
+        for key, rec in loaded.seeds.items():
+            mine = self.file.seeds.get(key)
+            if mine is None or rec.stamp > mine.stamp:
+                self.file.seeds[key] = rec
+        for key, rec in loaded.superseded.items():
+            self.file.superseded.setdefault(key, rec)
+        if self.file.step_times is None:
+            self.file.step_times = loaded.step_times
+        for key, value in loaded.extra.items():
+            self.file.extra.setdefault(key, value)
 
-    def get(self, row: Row, seed: int, fp: str | None) -> dict | None:
-        rec = self.data["seeds"].get(f"{row.name}/seed{seed}")
-        if rec is None or (fp is not None and rec.get("fingerprint") != fp):
+    @property
+    def seeds(self) -> dict[str, SeedRecord]:
+        return self.file.seeds
+
+    @property
+    def step_times(self) -> StepTimes | None:
+        return self.file.step_times
+
+    def get(self, row: Row, seed: int, fp: str | None) -> SeedRecord | None:
+        rec = self.file.seeds.get(f"{row.name}/seed{seed}")
+        if rec is None or (fp is not None and rec.fingerprint != fp):
             return None
         return rec
 
-    def current(self, row: Row) -> list[dict]:
+    def current(self, row: Row) -> list[SeedRecord]:
         """The row's seed records made by its current config, in seed order. A record whose
         fingerprint differs was made before the row's config changed: it is superseded, never
         reported or counted, and the runner trains that seed again; the new record moves it to
-        `superseded` ("<row>/seed<s>@<finished>"), so that the file keeps it."""
+        `superseded` ("<row>/seed<s>@<stamp>"), so that the file keeps it."""
         recs = (self.get(row, seed, row_fingerprint(self.table, row, seed, None)) for seed in range(row.seeds))
         return [rec for rec in recs if rec is not None]
 
     def superseded(self) -> list[str]:
         """Keys of the seed records that `current` leaves out, and of those moved aside."""
-        kept = {f"{r['row']}/seed{r['seed']}" for row in self.table.rows for r in self.current(row)}
-        aside = self.data.get("superseded", {})
-        stale = [k for k, rec in self.data["seeds"].items() if k not in kept and f"{k}@{_stamp(rec)}" not in aside]
+        kept = {r.key for row in self.table.rows for r in self.current(row)}
+        aside = self.file.superseded
+        stale = [k for k, rec in self.file.seeds.items() if k not in kept and f"{k}@{rec.stamp}" not in aside]
         return sorted(stale + list(aside))
 
-    def put(self, row: Row, seed: int, record: dict) -> None:
+    def put(self, row: Row, seed: int, record: SeedRecord) -> None:
         key = f"{row.name}/seed{seed}"
-        old = self.data["seeds"].get(key)
-        if old is not None and old.get("fingerprint") != record.get("fingerprint"):
-            self.data.setdefault("superseded", {})[f"{key}@{_stamp(old)}"] = old
-        self.data["seeds"][key] = record
+        old = self.file.seeds.get(key)
+        if old is not None and old.fingerprint != record.fingerprint:
+            self.file.superseded[f"{key}@{old.stamp}"] = old
+        self.file.seeds[key] = record
+        self.save()
+
+    def set_step_times(self, step_times: StepTimes) -> None:
+        self.file.step_times = step_times
+        self.save()
+
+    def set_summary(self, summary: dict) -> None:
+        self.file.summary = summary
         self.save()
 
     def save(self) -> None:
@@ -154,8 +151,7 @@ class Records:
         with open(self.paths[-1].with_suffix(".lock"), "w") as lock:  # beside the run folders, not committed
             fcntl.flock(lock, fcntl.LOCK_EX)
             self._merge(self._read())
-            text = json.dumps(_finite(self.data), indent=1, sort_keys=True, allow_nan=False) + "\n"
+            text = self.file.to_json()
             for path in self.paths:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 fileio.atomic_write_text(path, text)
-

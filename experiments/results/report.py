@@ -1,18 +1,45 @@
 """The report of a table: means and spreads over seeds, the differences judged by them,
-`table.md` and the pictures."""
+`table.md` and the pictures, built section by section from the typed records.
+
+`summarize` turns a table's `Records` into means and standard deviations per row (the summary
+that `results.json` keeps); `format_report` writes `table.md` from it, one function per section:
+
+* at convergence: each seed's best checkpoint by the score split's `select_metric`;
+* at equal training time: each row's best evaluation within the fastest-converging row's time;
+* differences from the baseline, by the rule (`difference`);
+* without the best-checkpoint pick: the mean over the last quarter's evaluations;
+* picked on val_seen: the score split's metrics at the evaluation val_seen picks (no selection
+  on the split that is reported);
+* how the trained agents move; the jumps-off diagnostic; step times; where and with which code
+  the rows were made (a row whose seeds come from different commits is marked).
+
+A difference between two rows is called one only by the rule: beyond twice the larger of their
+seeds' standard deviations, "difference"; otherwise "no measurable difference"; with one seed
+"one seed: no spread to judge it by".
+"""
 from __future__ import annotations
 
 import pathlib
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
-from egp_jax.training import train
+from egp_jax import fileio
+from egp_jax.config import SELECT_METRICS
 from experiments.results.records import Records, select_metric
 from experiments.results.runner import CONVERGED_FRACTION, best_evaluation, last_quarter_mean
+from experiments.results.schema import UNKNOWN, SeedRecord
 from experiments.results.tables import METRICS, Table
 
-def _stats(values: list[float]) -> tuple[float, float]:
+__all__ = ["FINDINGS_FILE", "PICK_SPLIT", "commit_note", "difference", "format_report", "plot_curves", "plot_table",
+           "signed", "summarize", "val_seen_pick", "verdict", "write_report"]
+
+FINDINGS_FILE = "findings.md"  # the hand-written paragraph beside a table's records
+PICK_SPLIT = "val_seen"  # the split of the reading without selection on the reported split
+Stat = tuple[float, float]  # (mean, sample sd) over seeds
+
+
+def _stats(values: Iterable[float | None]) -> Stat:
     arr = np.asarray([v for v in values if v is not None and not np.isnan(v)], np.float64)
     if arr.size == 0:
         return float("nan"), float("nan")
@@ -29,58 +56,69 @@ def _fmt(mean: float, sd: float, digits: int = 1) -> str:
     return f"{mean:.{digits}f} ± {sd:.{digits}f}"
 
 
-def _metric_stats(items: list, splits: tuple[str, ...], metrics_of: Callable[[Any, str], dict]) -> dict:
+def _metric_stats(items: list, splits: Iterable[str], metrics_of: Callable[[Any, str], dict]) -> dict:
     """`{split: {metric: (mean, sd)}}` over `items`, `metrics_of(item, split)` giving one item's metrics."""
     return {split: {key: _stats([metrics_of(item, split).get(key) for item in items]) for _, key, _ in METRICS}
             for split in splits}
 
 
+def val_seen_pick(record: SeedRecord, metric: str, split: str = PICK_SPLIT) -> dict | None:
+    """The recorded evaluation a seed's `split` (val_seen) `metric` picks (ties: the earliest),
+    so that the score split is read at a checkpoint chosen without looking at it; None when the
+    curve has no evaluation of `split`."""
+    return best_evaluation(list(record.curve), split=split, metric=metric)
+
+
 def summarize(table: Table, records: Records) -> dict:
-    """Means and standard deviations per row, at convergence and at equal training time."""
-    step_s = records.data.get("step_seconds", {}).get("rows", {})
-    step_ref = records.data.get("step_seconds", {}).get("reference")  # absent in records before the pairing
+    """Means and standard deviations per row: at convergence, without the pick, picked on
+    val_seen, how the agents move, jumps off, and at equal training time."""
+    step_times = records.step_times
+    metric = select_metric(table)
+    pick_on_val_seen = PICK_SPLIT in table.splits and table.score_split != PICK_SPLIT
     rows_out: dict[str, Any] = {}
     for row in table.rows:
         seeds = records.current(row)
-        rows_out[row.name] = {"label": row.label, "seeds": [r["seed"] for r in seeds], "complete": len(seeds) == row.seeds}
+        out: dict[str, Any] = {"label": row.label, "seeds": [r.seed for r in seeds], "complete": len(seeds) == row.seeds}
+        rows_out[row.name] = out
         if not seeds:
             continue
-        conv = _metric_stats(seeds, table.splits, lambda r, split: r["eval"][split]["metrics"])
-        rows_out[row.name]["at_convergence"] = conv
-        if row.trained:
-            rows_out[row.name]["best_step"] = _stats([r["best_step"] for r in seeds])
-            rows_out[row.name]["iterations"] = [r["iterations"] for r in seeds]
-            rows_out[row.name]["converged"] = [r["converged"] for r in seeds]
-            rows_out[row.name]["train_seconds_measured"] = _stats([r["train_seconds"] for r in seeds])
-            rows_out[row.name]["last_quarter"] = {
-                key: _stats([last_quarter_mean(r["curve"], table.score_split, key) for r in seeds])
-                for _, key, _ in METRICS}
-            rows_out[row.name]["evaluations"] = [len(r["curve"]) for r in seeds]
-            decisions = {split: {k: _stats([r["eval"][split]["decisions"][k] for r in seeds])
-                                 for k in seeds[0]["eval"][split]["decisions"]} for split in table.splits}
-            rows_out[row.name]["decisions"] = decisions
-            if row.name in step_s:
-                # Paired measurements: the row's ratio to the reference, in the reference's
-                # median seconds (the load drifts between pairs; a ratio does not).
-                v = step_s[row.name]
-                rows_out[row.name]["step_seconds"] = (v["ratio"] * step_s[step_ref]["median_s"] if step_ref
-                                                      else v["median_s"])
-            off = [r for r in seeds if "jumps_off" in r]
-            if off:
-                rows_out[row.name]["jumps_off"] = {
-                    "seeds": [r["seed"] for r in off],
-                    "with": _metric_stats(off, table.splits, lambda r, split: r["eval"][split]["metrics"]),
-                    "without": _metric_stats(off, table.splits, lambda r, split: r["jumps_off"][split]["metrics"]),
-                }
+        out["at_convergence"] = _metric_stats(seeds, table.splits, lambda r, split: r.eval[split].metrics)
+        out["commits"] = sorted({c for r in seeds for c in r.provenance.code})
+        if not row.trained:
+            continue
+        out["best_step"] = _stats([r.best_step for r in seeds])
+        out["iterations"] = [r.iterations for r in seeds]
+        out["converged"] = [r.converged for r in seeds]
+        out["train_seconds_measured"] = _stats([r.train_seconds for r in seeds])
+        out["last_quarter"] = {key: _stats([last_quarter_mean(list(r.curve), table.score_split, key) for r in seeds])
+                               for _, key, _ in METRICS}
+        out["evaluations"] = [len(r.curve) for r in seeds]
+        if pick_on_val_seen:
+            picks = [val_seen_pick(r, metric) for r in seeds]
+            if all(p is not None and table.score_split in p["eval"] for p in picks):
+                out["val_seen_pick"] = {
+                    "steps": [p["step"] for p in picks],
+                    "metrics": {key: _stats([p["eval"][table.score_split].get(key) for p in picks])
+                                for _, key, _ in METRICS}}
+        out["decisions"] = {split: {k: _stats([(r.eval[split].decisions or {}).get(k) for r in seeds])
+                                    for k in (seeds[0].eval[split].decisions or {})} for split in table.splits}
+        if step_times is not None and step_times.seconds(row.name) is not None:
+            out["step_seconds"] = step_times.seconds(row.name)
+        off = [r for r in seeds if r.jumps_off is not None]
+        if off:
+            out["jumps_off"] = {
+                "seeds": [r.seed for r in off],
+                "with": _metric_stats(off, table.splits, lambda r, split: r.eval[split].metrics),
+                "without": _metric_stats(off, table.splits, lambda r, split: r.jumps_off[split].metrics),
+            }
     trained = [r for r in table.rows if r.trained and "step_seconds" in rows_out[r.name]]
     equal = None
     if trained and all(rows_out[r.name]["complete"] for r in trained):
         budget_s = min(rows_out[r.name]["best_step"][0] * rows_out[r.name]["step_seconds"] for r in trained)
         equal = {"budget_seconds": budget_s, "rows": {}}
-        metric = select_metric(table)
         for r in trained:
             max_step = budget_s / rows_out[r.name]["step_seconds"]
-            picks = [best_evaluation(rec["curve"], max_step, table.score_split, metric) for rec in records.current(r)]
+            picks = [best_evaluation(list(rec.curve), max_step, table.score_split, metric) for rec in records.current(r)]
             equal["rows"][r.name] = {
                 "max_step": max_step, "steps": [p["step"] for p in picks],
                 "metrics": _metric_stats(picks, table.splits, lambda p, split: p["eval"][split]),
@@ -88,161 +126,281 @@ def summarize(table: Table, records: Records) -> dict:
     return {"rows": rows_out, "equal_time": equal}
 
 
-def difference(a: tuple[float, float], b: tuple[float, float], scale: float, num_seeds: int) -> str:
+def verdict(a: Stat, b: Stat, scale: float, num_seeds: int) -> tuple[float, float | None, str]:
+    """(`a` − `b` in printed units, twice the larger sd or None, the rule's words)."""
+    (ma, sa), (mb, sb) = a, b
+    delta = (ma - mb) * scale
+    if num_seeds < 2:
+        return delta, None, "one seed: no spread to judge it by"
+    bound = 2 * max(sa, sb) * scale
+    return delta, bound, "difference" if abs(delta) > bound else "no measurable difference"
+
+
+def difference(a: Stat, b: Stat, scale: float, num_seeds: int) -> str:
     """`a` − `b` (each a (mean, sd) over seeds, in units `scale` converts), called a difference
     only beyond twice the larger sd; with one seed there is no spread to judge by."""
-    (ma, sa), (mb, sb) = a, b
-    if np.isnan(ma) or np.isnan(mb):
+    if np.isnan(a[0]) or np.isnan(b[0]):
         return "-"
-    if num_seeds < 2:
-        return f"{(ma - mb) * scale:+.1f} (one seed: no spread to judge it by)"
-    delta = (ma - mb) * scale
-    bound = 2 * max(sa, sb) * scale
-    verdict = "difference" if abs(delta) > bound else "no measurable difference"
-    return f"{delta:+.1f} (2 sd: {bound:.1f}): {verdict}"
+    delta, bound, words = verdict(a, b, scale, num_seeds)
+    if bound is None:
+        return f"{signed(delta)} ({words})"
+    return f"{signed(delta)} (2 sd: {bound:.1f}): {words}"
 
 
-def format_report(table: Table, records: Records, summary: dict) -> str:
-    cols = [(c, k, s) for c, k, s in METRICS if c in table.metrics]
-    compared = [(c, k, s) for c, k, s in METRICS if c in table.compared]  # what the judged sections show
-    rows = summary["rows"]
-    lines = [f"# {table.name}: {table.title}", "",
-             f"Data: {table.data_note}. Command: `python -m experiments.results {table.name}`. "
-             f"Mean ± standard deviation over seeds (sample sd); SR, OSR, SPL, nDTW in %, TL and NE in metres.", ""]
+def signed(x: float) -> str:
+    """`x` to one decimal with its sign; a value that rounds to zero reads "±0.0"."""
+    text = f"{x:+.1f}"
+    return "±0.0" if text in ("+0.0", "-0.0") else text
 
-    def block(title: str, values: Callable[[str, str], dict | None], extra: Callable[[str], str]) -> None:
-        lines.extend([f"## {title}", "", "| agent | split | " + " | ".join(c for c, _, _ in cols) + " | |",
-                      "|---|---|" + "---|" * len(cols) + "---|"])
-        for row in table.rows:
-            for split in table.splits:
+
+# ---------------------------------------------------------------------------------------------
+# The sections of table.md
+
+
+class _Report:
+    """What every section reads: the table, its records and their summary."""
+
+    def __init__(self, table: Table, records: Records, summary: dict):
+        self.table, self.records, self.summary = table, records, summary
+        self.rows = summary["rows"]
+        self.cols = [(c, k, s) for c, k, s in METRICS if c in table.metrics]
+        self.compared = [(c, k, s) for c, k, s in METRICS if c in table.compared]
+        self.metric = select_metric(table)
+        self.base = table.baseline
+
+    def num_seeds(self, a: str, b: str) -> int:
+        return min(len(self.rows[a]["seeds"]), len(self.rows[b]["seeds"]))
+
+    def metrics_table(self, title: str, values: Callable[[str, str], dict | None],
+                      extra: Callable[[str], str]) -> list[str]:
+        lines = [f"## {title}", "", "| agent | split | " + " | ".join(c for c, _, _ in self.cols) + " | |",
+                 "|---|---|" + "---|" * len(self.cols) + "---|"]
+        for row in self.table.rows:
+            for split in self.table.splits:
                 v = values(row.name, split)
                 if v is None:
                     continue
-                cells = [_fmt(v[k][0] * s, v[k][1] * s, 2 if s == 1.0 else 1) for _, k, s in cols]
+                cells = [_fmt(v[k][0] * s, v[k][1] * s, 2 if s == 1.0 else 1) for _, k, s in self.cols]
                 lines.append(f"| {row.label} | {split} | " + " | ".join(cells) + f" | {extra(row.name)} |")
-        lines.append("")
+        return lines + [""]
 
-    def conv(name, split):
-        return rows[name].get("at_convergence", {}).get(split)
 
-    def conv_extra(name):
-        r = rows[name]
+def _header(rep: _Report) -> list[str]:
+    t = rep.table
+    lines = [f"# {t.name}: {t.title}", "",
+             f"Data: {t.data_note}. Command: `python -m experiments.results {t.name}`. "
+             "Mean ± standard deviation over seeds (sample sd); SR, OSR, SPL, nDTW, SDTW, CLS in %, TL and NE in "
+             "metres. A difference is called one only beyond twice the larger seed sd.", ""]
+    return lines
+
+
+def _at_convergence(rep: _Report) -> list[str]:
+    def extra(name: str) -> str:
+        r = rep.rows[name]
         if "best_step" not in r:
             return _seeds(len(r["seeds"]))
         t = r.get("step_seconds")
         time_s = f", {r['best_step'][0] * t / 60:.1f} min to the best at {t:.3f} s/step" if t else ""
         conv_flags = "all converged" if all(r["converged"]) else f"converged: {r['converged']}"
-        paper = f"; paper: {table.row(name).paper}" if table.row(name).paper else ""
+        paper = f"; paper: {rep.table.row(name).paper}" if rep.table.row(name).paper else ""
         return (f"{_seeds(len(r['seeds']))}{paper}; best at step {r['best_step'][0]:.0f} ± {r['best_step'][1]:.0f} of "
                 f"{r['iterations']}{time_s}; {conv_flags}")
 
-    block(f"At convergence (each seed's best checkpoint by {table.score_split} "
-          f"{train.SELECT_METRICS[select_metric(table)]})", conv, conv_extra)
-    eq = summary["equal_time"]
-    if eq is not None:
-        lines.append(f"Equal training time: {eq['budget_seconds'] / 60:.1f} min of training per agent "
-                     "(the fastest-converging agent's mean steps to its best, times its step time; "
-                     "each agent's steps = that time / its own step time).")
-        lines.append("")
-        block("At equal training time", lambda n, s: eq["rows"].get(n, {}).get("metrics", {}).get(s),
-              lambda n: (f"steps ≤ {eq['rows'][n]['max_step']:.0f} (best at {eq['rows'][n]['steps']})"
-                         if n in eq["rows"] else ""))
-    base = table.baseline
-    if rows.get(base, {}).get("at_convergence"):
-        lines.extend([f"## Differences from {table.row(base).label} (mean difference; a difference only beyond "
-                      "twice the larger seed sd)", ""])
-        for row in table.rows:
-            if row.name == base or "at_convergence" not in rows[row.name]:
-                continue
-            for split in table.splits:
-                for c, k, s in compared:
-                    n = min(len(rows[row.name]["seeds"]), len(rows[base]["seeds"]))
-                    d = difference(rows[row.name]["at_convergence"][split][k], rows[base]["at_convergence"][split][k], s, n)
-                    line = f"- {row.label} − `{base}`, {split} {c}, at convergence: {d}"
-                    if eq is not None and row.name in eq["rows"] and base in eq["rows"]:
-                        d2 = difference(eq["rows"][row.name]["metrics"][split][k], eq["rows"][base]["metrics"][split][k], s, n)
-                        line += f"; at equal time: {d2}"
-                    lines.append(line)
-        lines.append("")
-    plateau_rows = [r for r in table.rows if "last_quarter" in rows[r.name]]
-    if plateau_rows:
-        base_q = rows.get(base, {}).get("last_quarter")
-        lines.extend([f"## Without the best-checkpoint pick ({table.score_split}, each seed's mean over the "
-                      f"evaluations after the first {CONVERGED_FRACTION:.0%} of its run)", "",
-                      "The best of a run's evaluations on the split that picks it overstates the run, and the more "
-                      "evaluations a run had, the more; the mean over the converged plateau picks nothing.", "",
-                      "| agent | " + " | ".join(c for c, _, _ in compared) + " | evaluations per seed |"
-                      + (" " + " | ".join(f"{c} − `{base}`" for c, _, _ in compared) + " |" if base_q else ""),
-                      "|---|" + "---|" * len(compared) + "---|" + ("---|" * len(compared) if base_q else "")])
-        for r in plateau_rows:
-            q = rows[r.name]["last_quarter"]
-            cells = [_fmt(q[k][0] * s, q[k][1] * s) for _, k, s in compared]
-            line = f"| {r.label} | " + " | ".join(cells) + f" | {rows[r.name]['evaluations']} |"
-            if base_q:
-                n = min(len(rows[r.name]["seeds"]), len(rows[base]["seeds"]))
-                line += " " + " | ".join("" if r.name == base else difference(q[k], base_q[k], s, n)
-                                         for _, k, s in compared) + " |"
-            lines.append(line)
-        lines.append("")
-    dec_rows = [r for r in table.rows if "decisions" in rows[r.name]]
-    if dec_rows:
-        # Rows whose top-K drops candidates also report how often the neighbour the local
-        # baseline would take (the reference's next step) was left out of the graph.
-        ranked = any("ranker_dropped_share" in rows[r.name]["decisions"][split] for r in dec_rows for split in table.splits)
-        extra = (" top-K left out the reference's next neighbour |", "---|") if ranked else ("", "")
-        lines.extend(["## How the trained agents move (best checkpoints, means over seeds)", "",
-                      "| agent | split | decisions / episode | jumps (> 1 hop) / moves | backtracks / moves | "
-                      "episodes with a jump | SR with a jump | SR without |" + extra[0],
-                      "|---|---|---|---|---|---|---|---|" + extra[1]])
-        for r in dec_rows:
-            for split in table.splits:
-                d = rows[r.name]["decisions"][split]
-                pct = lambda k: _fmt(d[k][0] * 100, d[k][1] * 100) if k in d else "-"  # noqa: E731
-                lines.append(f"| {r.label} | {split} | {_fmt(*d['decisions_per_episode'], digits=2)} | "
-                             f"{pct('jump_share_of_moves')} | {pct('backtrack_share_of_moves')} | "
-                             f"{pct('episodes_with_jump')} | {pct('sr_with_jump')} | {pct('sr_without_jump')} |"
-                             + (f" {pct('ranker_dropped_share')} |" if ranked else ""))
-        lines.append("")
-    off_rows = [r for r in table.rows if "jumps_off" in rows[r.name]]
-    if off_rows:
-        judged = [(c, k, s) for c, k, s in METRICS if k in ("success_rate", select_metric(table))]
-        lines.extend(["## Diagnostic: the trained EGP agent with its jumps disabled at test time", "",
-                      "The same best checkpoints, evaluated again with `rollout.max_jump_hops=1` (the actions cut "
-                      "to the frontier nodes one hop away and STOP; no jump and no return to an earlier frontier).", "",
-                      "| agent | split | " + " | ".join(f"{c} with jumps | {c} jumps off" for c, _, _ in compared) + " | "
-                      + " | ".join(f"{c}: off − with" for c, _, _ in judged) + " | seeds |",
-                      "|---|---|" + "---|---|" * len(compared) + "---|" * len(judged) + "---|"])
-        for r in off_rows:
-            d = rows[r.name]["jumps_off"]
-            for split in table.splits:
-                w, o = d["with"][split], d["without"][split]
-                cells = [f"{_fmt(w[k][0] * s, w[k][1] * s)} | {_fmt(o[k][0] * s, o[k][1] * s)}" for _, k, s in compared]
-                diffs = [difference(o[k], w[k], s, len(d["seeds"])) for _, k, s in judged]
-                lines.append(f"| {r.label} | {split} | " + " | ".join(cells) + " | " + " | ".join(diffs)
-                             + f" | {len(d['seeds'])} |")
-        lines.append("")
-    step_s = records.data.get("step_seconds")
-    if step_s:
-        ref = step_s.get("reference")
-        if ref:  # each row alternated with the reference in one process
-            per = ", ".join(f"{n} {v['median_s']:.3f} s ({v['ratio']:.2f}x)" for n, v in step_s["rows"].items())
-            how = f"each row alternated with `{ref}` in one process, its ratio to `{ref}` in those rounds in brackets"
-        else:  # records measured before the pairing: every row alternated together
-            per = ", ".join(f"{n} {v['median_s']:.3f} s" for n, v in step_s["rows"].items())
-            how = "side by side"
-        lines.append(f"Step times (median, {how}, {step_s['measured']}, {step_s['machine']['cpu']}, "
-                     f"{step_s['machine']['cores']} cores): {per}.")
-    reported = [r for row in table.rows for r in records.current(row)]
-    machines = sorted({(r["machine"]["cpu"], r["machine"]["cores"]) for r in reported})
-    dates = sorted(r["finished"][:10] for r in reported)
-    if dates:
-        lines.append(f"Runs finished {dates[0]} to {dates[-1]} on " + "; ".join(f"{c} ({n} cores)" for c, n in machines) + ".")
-    old = records.superseded()
-    if old:
-        lines.append("")
-        lines.append("Superseded (made before their row's config changed; kept in `results.json`, not reported): "
-                     + ", ".join(f"`{k}`" for k in old) + ".")
+    return rep.metrics_table(
+        f"At convergence (each seed's best checkpoint by {rep.table.score_split} {SELECT_METRICS[rep.metric]})",
+        lambda name, split: rep.rows[name].get("at_convergence", {}).get(split), extra)
+
+
+def _equal_time(rep: _Report) -> list[str]:
+    eq = rep.summary["equal_time"]
+    if eq is None:
+        return []
+    lines = [f"Equal training time: {eq['budget_seconds'] / 60:.1f} min of training per agent (the fastest-converging "
+             "agent's mean steps to its best, times its step time; each agent's steps = that time / its own step "
+             "time).", ""]
+    return lines + rep.metrics_table(
+        "At equal training time", lambda n, s: eq["rows"].get(n, {}).get("metrics", {}).get(s),
+        lambda n: f"steps ≤ {eq['rows'][n]['max_step']:.0f} (best at {eq['rows'][n]['steps']})" if n in eq["rows"] else "")
+
+
+def _differences(rep: _Report) -> list[str]:
+    base, rows, eq = rep.base, rep.rows, rep.summary["equal_time"]
+    if not rows.get(base, {}).get("at_convergence"):
+        return []
+    lines = [f"## Differences from {rep.table.row(base).label} (mean difference; a difference only beyond twice the "
+             "larger seed sd)", ""]
+    for row in rep.table.rows:
+        if row.name == base or "at_convergence" not in rows[row.name]:
+            continue
+        n = rep.num_seeds(row.name, base)
+        for split in rep.table.splits:
+            for c, k, s in rep.compared:
+                d = difference(rows[row.name]["at_convergence"][split][k], rows[base]["at_convergence"][split][k], s, n)
+                line = f"- {row.label} − `{base}`, {split} {c}, at convergence: {d}"
+                if eq is not None and row.name in eq["rows"] and base in eq["rows"]:
+                    d2 = difference(eq["rows"][row.name]["metrics"][split][k], eq["rows"][base]["metrics"][split][k], s, n)
+                    line += f"; at equal time: {d2}"
+                lines.append(line)
+    return lines + [""]
+
+
+def _reading_table(rep: _Report, key: str, title: str, intro: str, counts: Callable[[dict], str],
+                   count_title: str) -> list[str]:
+    """A row per trained row of one reading of the score split (`key` in the summary's rows),
+    each compared metric judged against the baseline's same reading."""
+    picked = [r for r in rep.table.rows if key in rep.rows[r.name]]
+    if not picked:
+        return []
+    base_v = rep.rows.get(rep.base, {}).get(key)
+    lines = [f"## {title}", "", intro, "",
+             "| agent | " + " | ".join(c for c, _, _ in rep.compared) + f" | {count_title} |"
+             + (" " + " | ".join(f"{c} − `{rep.base}`" for c, _, _ in rep.compared) + " |" if base_v else ""),
+             "|---|" + "---|" * len(rep.compared) + "---|" + ("---|" * len(rep.compared) if base_v else "")]
+    for r in picked:
+        v = rep.rows[r.name][key]
+        v = v.get("metrics", v)
+        cells = [_fmt(v[k][0] * s, v[k][1] * s) for _, k, s in rep.compared]
+        line = f"| {r.label} | " + " | ".join(cells) + f" | {counts(rep.rows[r.name])} |"
+        if base_v:
+            b = base_v.get("metrics", base_v)
+            n = rep.num_seeds(r.name, rep.base)
+            line += " " + " | ".join("" if r.name == rep.base else difference(v[k], b[k], s, n)
+                                     for _, k, s in rep.compared) + " |"
+        lines.append(line)
+    return lines + [""]
+
+
+def _without_pick(rep: _Report) -> list[str]:
+    return _reading_table(
+        rep, "last_quarter",
+        f"Without the best-checkpoint pick ({rep.table.score_split}, each seed's mean over the evaluations after the "
+        f"first {CONVERGED_FRACTION:.0%} of its run)",
+        "The best of a run's evaluations on the split that picks it overstates the run, and the more evaluations a "
+        "run had, the more; the mean over the converged plateau picks nothing.",
+        lambda r: str(r["evaluations"]), "evaluations per seed")
+
+
+def _picked_on_val_seen(rep: _Report) -> list[str]:
+    return _reading_table(
+        rep, "val_seen_pick",
+        f"Picked on {PICK_SPLIT} ({rep.table.score_split} at each seed's evaluation with the best {PICK_SPLIT} "
+        f"{SELECT_METRICS[rep.metric]})",
+        f"The checkpoint is chosen on {PICK_SPLIT} and read on {rep.table.score_split}, so no selection touches the "
+        "split that is reported (computed from the recorded evaluation curves, the same evaluations as the other "
+        "readings).", lambda r: str(r["val_seen_pick"]["steps"]), "picked steps")
+
+
+def _movement(rep: _Report) -> list[str]:
+    dec_rows = [r for r in rep.table.rows if rep.rows[r.name].get("decisions")]
+    if not dec_rows:
+        return []
+    splits = rep.table.splits
+    # Rows whose top-K drops candidates also report how often the neighbour the local baseline
+    # would take (the reference's next step) was left out of the graph.
+    ranked = any("ranker_dropped_share" in rep.rows[r.name]["decisions"][s] for r in dec_rows for s in splits)
+    extra = (" top-K left out the reference's next neighbour |", "---|") if ranked else ("", "")
+    lines = ["## How the trained agents move (best checkpoints, means over seeds)", "",
+             "| agent | split | decisions / episode | jumps (> 1 hop) / moves | backtracks / moves | "
+             "episodes with a jump | SR with a jump | SR without |" + extra[0],
+             "|---|---|---|---|---|---|---|---|" + extra[1]]
+    for r in dec_rows:
+        for split in splits:
+            d = rep.rows[r.name]["decisions"][split]
+            pct = lambda k: _fmt(d[k][0] * 100, d[k][1] * 100) if k in d else "-"  # noqa: E731
+            lines.append(f"| {r.label} | {split} | {_fmt(*d['decisions_per_episode'], digits=2)} | "
+                         f"{pct('jump_share_of_moves')} | {pct('backtrack_share_of_moves')} | "
+                         f"{pct('episodes_with_jump')} | {pct('sr_with_jump')} | {pct('sr_without_jump')} |"
+                         + (f" {pct('ranker_dropped_share')} |" if ranked else ""))
+    return lines + [""]
+
+
+def _jumps_off(rep: _Report) -> list[str]:
+    off_rows = [r for r in rep.table.rows if "jumps_off" in rep.rows[r.name]]
+    if not off_rows:
+        return []
+    judged = [(c, k, s) for c, k, s in METRICS if k in ("success_rate", rep.metric)]
+    lines = ["## Diagnostic: the trained EGP agent with its jumps disabled at test time", "",
+             "The same best checkpoints, evaluated again with `rollout.max_jump_hops=1` (the actions cut to the "
+             "frontier nodes one hop away and STOP; no jump and no return to an earlier frontier).", "",
+             "| agent | split | " + " | ".join(f"{c} with jumps | {c} jumps off" for c, _, _ in rep.compared) + " | "
+             + " | ".join(f"{c}: off − with" for c, _, _ in judged) + " | seeds |",
+             "|---|---|" + "---|---|" * len(rep.compared) + "---|" * len(judged) + "---|"]
+    for r in off_rows:
+        d = rep.rows[r.name]["jumps_off"]
+        for split in rep.table.splits:
+            w, o = d["with"][split], d["without"][split]
+            cells = [f"{_fmt(w[k][0] * s, w[k][1] * s)} | {_fmt(o[k][0] * s, o[k][1] * s)}" for _, k, s in rep.compared]
+            diffs = [difference(o[k], w[k], s, len(d["seeds"])) for _, k, s in judged]
+            lines.append(f"| {r.label} | {split} | " + " | ".join(cells) + " | " + " | ".join(diffs)
+                         + f" | {len(d['seeds'])} |")
+    return lines + [""]
+
+
+def _step_times(rep: _Report) -> list[str]:
+    st = rep.records.step_times
+    if st is None:
+        return []
+    if st.reference:  # each row alternated with the reference in one process
+        per = ", ".join(f"{n} {v.median_s:.3f} s ({v.ratio:.2f}x)" for n, v in st.rows.items())
+        how = f"each row alternated with `{st.reference}` in one process, its ratio to `{st.reference}` in those rounds in brackets"
+    else:  # records measured before the pairing: every row alternated together
+        per = ", ".join(f"{n} {v.median_s:.3f} s" for n, v in st.rows.items())
+        how = "side by side"
+    commit = st.provenance.commit[:10] if st.provenance.known else UNKNOWN
+    return [f"Step times (median, {how}, {st.measured}, {st.machine.get('cpu', UNKNOWN)}, "
+            f"{st.machine.get('cores', '?')} cores, commit {commit}): {per}."]
+
+
+def _short(commit: str) -> str:
+    return commit[:10] if commit != UNKNOWN else UNKNOWN
+
+
+def commit_note(rows: dict, name: str) -> str:
+    """The code a row's seeds were made by; "mixed" when they come from different commits."""
+    commits = rows[name].get("commits", [])
+    if len(commits) > 1:
+        return f"**seeds from different commits**: {', '.join(_short(c) for c in commits)}"
+    if commits == [UNKNOWN]:
+        return "commit unknown (recorded before records named their code)"
+    return f"commit {_short(commits[0])}" if commits else ""
+
+
+def _provenance(rep: _Report) -> list[str]:
+    reported = [r for row in rep.table.rows for r in rep.records.current(row)]
+    if not reported:
+        return []
+    machines = sorted({(r.machine.get("cpu", UNKNOWN), r.machine.get("cores", "?")) for r in reported})
+    dates = sorted(r.finished[:10] for r in reported)
+    lines = ["", f"Runs finished {dates[0]} to {dates[-1]} on "
+             + "; ".join(f"{c} ({n} cores)" for c, n in machines) + ".", "", "Code of each row:", ""]
+    for row in rep.table.rows:
+        if rep.rows[row.name]["seeds"]:
+            lines.append(f"- {row.label}: {commit_note(rep.rows, row.name)}")
+    return lines
+
+
+def _superseded(rep: _Report) -> list[str]:
+    old = rep.records.superseded()
+    if not old:
+        return []
+    return ["", "Superseded (made before their row's config changed; kept in `results.json`, not reported): "
+            + ", ".join(f"`{k}`" for k in old) + "."]
+
+
+SECTIONS = (_header, _at_convergence, _equal_time, _differences, _without_pick, _picked_on_val_seen, _movement,
+            _jumps_off, _step_times, _provenance, _superseded)
+
+
+def format_report(table: Table, records: Records, summary: dict) -> str:
+    rep = _Report(table, records, summary)
+    lines: list[str] = []
+    for section in SECTIONS:
+        lines += section(rep)
     return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------
+# Pictures
 
 
 def plot_table(table: Table, records: Records, summary: dict, out_path: pathlib.Path) -> pathlib.Path:
@@ -257,7 +415,7 @@ def plot_table(table: Table, records: Records, summary: dict, out_path: pathlib.
         for i, row in enumerate(table.rows):
             seeds = records.current(row)
             for j, key in enumerate(("success_rate", "spl")):
-                vals = [100 * r["eval"][split]["metrics"][key] for r in seeds if split in r["eval"]]
+                vals = [100 * r.eval[split].metrics[key] for r in seeds if split in r.eval]
                 if not vals:
                     continue
                 x = j + (i - (len(table.rows) - 1) / 2) * width
@@ -287,16 +445,16 @@ def plot_curves(table: Table, records: Records, summary: dict, out_path: pathlib
             continue
         step_s = summary["rows"][row.name].get("step_seconds")
         for rec in records.current(row):
-            steps = np.array([p["step"] for p in rec["curve"]])
-            spl = np.array([100 * p["eval"][table.score_split][metric] for p in rec["curve"]])
-            label = row.label if rec["seed"] == 0 else None
-            ax_it.plot(steps, spl, color=f"C{i}", lw=1, marker="o", ms=2, alpha=0.8, label=label)
-            seconds = steps * step_s if step_s else np.array([p["train_s"] for p in rec["curve"]])
-            ax_t.plot(seconds / 60, spl, color=f"C{i}", lw=1, marker="o", ms=2, alpha=0.8, label=label)
+            steps = np.array([p["step"] for p in rec.curve])
+            score = np.array([100 * p["eval"][table.score_split][metric] for p in rec.curve])
+            label = row.label if rec.seed == 0 else None
+            ax_it.plot(steps, score, color=f"C{i}", lw=1, marker="o", ms=2, alpha=0.8, label=label)
+            seconds = steps * step_s if step_s else np.array([p["train_s"] for p in rec.curve])
+            ax_t.plot(seconds / 60, score, color=f"C{i}", lw=1, marker="o", ms=2, alpha=0.8, label=label)
     ax_it.set_xlabel("iterations")
     ax_t.set_xlabel("training time, min (iterations × step time measured side by side)")
     for ax in (ax_it, ax_t):
-        ax.set_ylabel(f"{table.score_split} {train.SELECT_METRICS[metric]}, %")
+        ax.set_ylabel(f"{table.score_split} {SELECT_METRICS[metric]}, %")
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:  # no trained seed reported yet: no legend
             ax.legend(fontsize=7)
@@ -306,14 +464,14 @@ def plot_curves(table: Table, records: Records, summary: dict, out_path: pathlib
 
 
 def write_report(table: Table, records: Records, dirs: list[pathlib.Path]) -> dict:
+    """The summary (saved into the records), `table.md` and the pictures in each of `dirs`."""
     summary = summarize(table, records)
-    records.data["summary"] = summary
-    records.save()
+    records.set_summary(summary)
     text = format_report(table, records, summary)
     for d in dirs:
         d.mkdir(parents=True, exist_ok=True)
-        (d / "table.md").write_text(text)
-        if records.data["seeds"]:
+        fileio.atomic_write_text(d / "table.md", text)
+        if records.seeds:
             plot_table(table, records, summary, d / f"{table.name}.png")
             if any(r.trained for r in table.rows):
                 plot_curves(table, records, summary, d / f"{table.name}_curves.png")

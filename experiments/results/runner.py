@@ -11,15 +11,16 @@ import time
 
 import numpy as np
 
-from egp_jax import compiled, provenance, viz
+from egp_jax import compiled, presets, viz
 from egp_jax import config as config_lib
-from egp_jax import presets as configs
 from egp_jax.agent.networks import PolicyKind
 from egp_jax.config import Config
 from egp_jax.evaluation import evaluate
 from egp_jax.evaluation.evaluate import decision_summary
 from egp_jax.training import runs, train
-from experiments.results.records import Records, machine, row_config, row_fingerprint, timestamp
+from egp_jax.provenance import machine, timestamp
+from experiments.results.records import Records, row_config, row_fingerprint
+from experiments.results.schema import Provenance, RowStepTime, SeedRecord, SplitResult, StepTimes
 from experiments.results.tables import METRICS, SCORE_SPLIT, Budget, Row, Table
 from experiments.steps import build_train_step
 
@@ -130,13 +131,13 @@ def evaluate_best(run_dir: pathlib.Path, splits: tuple[str, ...], progress: bool
         result = evaluate.evaluate_split(fn, run.dataset, split, batch_size=cfg.eval_batch_size, key=key,
                                          max_episodes=cfg.data.max_eval_episodes, progress=progress, mesh=run.mesh)
         evaluate.write_result(result, run_dir / "eval", f"best_step{run.step}{tag}")
-        out[split] = {"metrics": _metrics_of(result.summary), "decisions": decision_summary(result),
-                      "num_episodes": int(result.summary["num_episodes"])}
+        out[split] = SplitResult(metrics=_metrics_of(result.summary), decisions=decision_summary(result),
+                                 num_episodes=int(result.summary["num_episodes"]))
     return {"step": run.step, "splits": out}
 
 
 def run_trained_seed(table: Table, row: Row, seed: int, out_dir: pathlib.Path, data_dir: str | None,
-                     progress: bool = True) -> dict:
+                     progress: bool = True) -> SeedRecord:
     cfg = row_config(table, row, seed, data_dir)
     run_dir = out_dir / row.name / f"seed{seed}"
     wall = time.time()
@@ -145,29 +146,12 @@ def run_trained_seed(table: Table, row: Row, seed: int, out_dir: pathlib.Path, d
     curve = eval_curve(events)
     best = evaluate_best(run_dir, table.splits, progress=progress)
     compile_s = [e["compile_s"] for e in events if e.get("event") == "compile"]
-    return {
-        "row": row.name, "seed": seed, "config": row.config, "overrides": list(row.overrides + table.overrides),
-        "fingerprint": row_fingerprint(table, row, seed, data_dir), "converged": status["converged"], "iterations": status["iterations"],
-        "best_step": best["step"], "train_seconds": curve[-1]["train_s"] if curve else None,
-        "compile_seconds": compile_s, "wall_seconds_this_call": time.time() - wall,
-        "eval": best["splits"], "curve": curve, "finished": timestamp(), "machine": machine(),
-        "provenance": record_provenance(events),
-    }
-
-
-def record_provenance(events: list[dict] | None = None) -> dict:
-    """The provenance of a record made now (`egp_jax.provenance`: this process's commit, dirty
-    flag, libraries, CPU and time) and, for a trained seed, every training start of its run
-    (`start` events: step, commit, dirty, CPU), since a seed resumed across sessions may span
-    commits and machines; `commits` lists the distinct ones."""
-    out = provenance.provenance()
-    if events is not None:
-        starts = [{"step": e["step"], "commit": e.get("commit", provenance.UNKNOWN), "dirty": e.get("dirty"),
-                   "cpu": e.get("machine", {}).get("cpu", provenance.UNKNOWN), "time": e.get("time")}
-                  for e in events if e.get("event") == "start"]
-        out["training_starts"] = starts
-        out["commits"] = sorted({s["commit"] for s in starts}) or [provenance.UNKNOWN]
-    return out
+    return SeedRecord(
+        row=row.name, seed=seed, config=row.config, overrides=tuple(row.overrides + table.overrides),
+        fingerprint=row_fingerprint(table, row, seed, data_dir), converged=status["converged"],
+        iterations=status["iterations"], best_step=best["step"], train_seconds=curve[-1]["train_s"] if curve else None,
+        compile_seconds=tuple(compile_s), wall_seconds_this_call=time.time() - wall, eval=best["splits"],
+        curve=tuple(curve), finished=timestamp(), machine=machine(), provenance=Provenance.now(events))
 
 
 JUMPS_OFF = {"max_jump_hops": 1}  # the diagnostic: the trained EGP agent, its jumps disabled at test time
@@ -181,12 +165,12 @@ def diagnose_jumps_off(table: Table, records: Records, out_dir: pathlib.Path, da
     worth to the trained agent; it needs the seed's run folder. Returns the seeds evaluated."""
     done = 0
     for row in table.rows:
-        if not row.trained or row.table is not None or configs.get(row.config).agent.policy is PolicyKind.LOCAL:
+        if not row.trained or row.table is not None or presets.get(row.config).agent.policy is PolicyKind.LOCAL:
             continue
         done_before = done
         for seed in range(row.seeds):
             rec = records.get(row, seed, row_fingerprint(table, row, seed, data_dir))
-            if rec is None or "jumps_off" in rec:
+            if rec is None or rec.jumps_off is not None:
                 continue
             run_dir = out_dir / table.name / row.name / f"seed{seed}"
             if not (run_dir / "checkpoints_best").is_dir():
@@ -195,21 +179,21 @@ def diagnose_jumps_off(table: Table, records: Records, out_dir: pathlib.Path, da
                 continue
             print(f"[{table.name}] {row.name} seed {seed}: evaluating with jumps disabled", file=sys.stderr)
             best = evaluate_best(run_dir, table.splits, progress, rollout_overrides=JUMPS_OFF, tag="_jumps_off")
-            if best["step"] != rec["best_step"]:
-                raise RuntimeError(f"{run_dir}: best checkpoint is step {best['step']}, the record's {rec['best_step']}")
-            records.put(row, seed, dict(rec, jumps_off=best["splits"], updated=timestamp(),
-                                        jumps_off_provenance=record_provenance()))
+            if best["step"] != rec.best_step:
+                raise RuntimeError(f"{run_dir}: best checkpoint is step {best['step']}, the record's {rec.best_step}")
+            records.put(row, seed, rec.replace(jumps_off=best["splits"], updated=timestamp(),
+                                               jumps_off_provenance=Provenance.now()))
             done += 1
         if done > done_before:
             compiled.release_compiled_programs()  # the next row is another model
     return done
 
 
-def run_reference_seed(table: Table, row: Row, seed: int, data_dir: str | None) -> dict:
+def run_reference_seed(table: Table, row: Row, seed: int, data_dir: str | None) -> SeedRecord:
     import jax
 
     data = data_dir or table.data_dir
-    cfg = configs.get(next(r.config for r in table.rows if r.trained))
+    cfg = presets.get(next(r.config for r in table.rows if r.trained))
     if data is not None:
         cfg = config_lib.override(cfg, [f"data.data_dir={data}"])
     cfg = config_lib.override(cfg, [*table.overrides, f"seed={seed}"])
@@ -220,9 +204,9 @@ def run_reference_seed(table: Table, row: Row, seed: int, data_dir: str | None) 
         result = evaluate.evaluate_split(
             evaluate.reference_rollout_fn(row.reference, max_hops), dataset, split, batch_size=cfg.eval_batch_size,
             key=jax.random.fold_in(jax.random.key(seed), 1), max_episodes=cfg.data.max_eval_episodes, progress=False)
-        out[split] = {"metrics": _metrics_of(result.summary), "num_episodes": int(result.summary["num_episodes"])}
-    return {"row": row.name, "seed": seed, "reference": row.reference, "fingerprint": f"reference-{row.reference}",
-            "eval": out, "finished": timestamp(), "machine": machine(), "provenance": record_provenance()}
+        out[split] = SplitResult(metrics=_metrics_of(result.summary), num_episodes=int(result.summary["num_episodes"]))
+    return SeedRecord(row=row.name, seed=seed, reference=row.reference, fingerprint=f"reference-{row.reference}",
+                      eval=out, finished=timestamp(), machine=machine(), provenance=Provenance.now())
 
 
 
@@ -231,7 +215,7 @@ def run_reference_seed(table: Table, row: Row, seed: int, data_dir: str | None) 
 
 
 def measure_step_times(rows: list[tuple[Table, Row, pathlib.Path]], data_dir: str | None, reference: str | None = None,
-                       steps: int = 8, rounds: int = 3) -> dict:
+                       steps: int = 8, rounds: int = 3) -> StepTimes:
     """Median seconds per train step of each trained row (its table, the row, its seed-0 run
     folder), each row measured in one process side by side with the reference row (`reference`
     where it is among `rows`, else the first): `rounds` x `steps` steps of each, alternating the
@@ -285,9 +269,8 @@ def measure_step_times(rows: list[tuple[Table, Row, pathlib.Path]], data_dir: st
         ratios[spec[1].name] = float(np.median(row_t) / np.median(ref_t))
         del live
         compiled.release_compiled_programs(jax_caches=False)  # the reference's step stays referenced
-    return {
-        "rows": {name: {"median_s": float(np.median(times[name])), "min_s": float(np.min(times[name])),
-                        "max_s": float(np.max(times[name])), "ratio": ratios[name]} for name in names},
-        "reference": ref_name, "steps_per_round": steps, "rounds": rounds, "measured": timestamp(),
-        "machine": machine(), "load_average": list(os.getloadavg()), "provenance": record_provenance(),
-    }
+    return StepTimes(
+        rows={name: RowStepTime(median_s=float(np.median(times[name])), min_s=float(np.min(times[name])),
+                                max_s=float(np.max(times[name])), ratio=ratios[name]) for name in names},
+        reference=ref_name, steps_per_round=steps, rounds=rounds, measured=timestamp(), machine=machine(),
+        load_average=tuple(os.getloadavg()), provenance=Provenance.now())
