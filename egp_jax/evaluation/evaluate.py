@@ -213,15 +213,17 @@ def run_reference_agent(
     connectivity_dir: str | None = None,
     num_hops: int = reference_agents.RANDOM_HOPS,
     max_episodes: int | None = None,
+    vocab: str | None = None,
 ) -> dict[str, float]:
     """`egp agent`: rolls a reference agent out over a split and writes a submission file.
 
     `num_hops`: the random and blind walks' length; `max_episodes`: the split's first episodes
-    only (file order). Returns the jitted metrics' summary (the scorer gives the same numbers
-    from the file).
+    only (file order); `vocab`: the vocabulary file when the data folder has none and no train
+    split to build one from (the agents read no instruction, but episodes are tokenized).
+    Returns the jitted metrics' summary (the scorer gives the same numbers from the file).
     """
     data = DataConfig(data_dir=data_dir, connectivity_dir=connectivity_dir, dataset=dataset, features="none",
-                      vocab=None)
+                      vocab=vocab)
     ds = load_dataset(data, [split])
     max_hops = reference_scan_hops(ds.splits[split], num_hops)
     result = evaluate_split(

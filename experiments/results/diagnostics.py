@@ -2,6 +2,7 @@
 
     python -m experiments.results.diagnostics reference_agents   # stop / random / blind / shortest
     python -m experiments.results.diagnostics teacher            # each preset's supervision as actions
+    python -m experiments.results.diagnostics planning_demand    # what the data asks of a planner
 
 Each writes `docs/results/diagnostics/<name>.json` (the rows, the command, `egp_jax.provenance`)
 and `<name>.md` (its table, generated from the JSON; `--report` rebuilds every `.md` from the
@@ -18,6 +19,8 @@ import pathlib
 import sys
 import tempfile
 from typing import Callable
+
+import numpy as np
 
 from egp_jax import config as config_lib
 from egp_jax import fileio, presets, xla_setup
@@ -42,6 +45,7 @@ class Diagnostic:
     title: str
     note: str
     compute: Callable[[], list[dict]]
+    render_rows: Callable[[list[dict]], list[str]] | None = None  # default: the metrics table
 
 
 def _datasets() -> list[dict]:
@@ -50,7 +54,7 @@ def _datasets() -> list[dict]:
         {"data": "real R2R", "data_dir": str(SHARED_DATA), "connectivity": None, "dataset": "R2R", "max": None},
         {"data": "embedded benchmark", "data_dir": "data/synth", "connectivity": None, "dataset": "R2R", "max": None},
         {"data": "R4R (from real R2R)", "data_dir": str(R4R_DIR), "connectivity": str(SHARED_DATA / "connectivity"),
-         "dataset": "R4R", "max": R4R_MAX_UNSEEN},
+         "dataset": "R4R", "max": R4R_MAX_UNSEEN, "vocab": str(SHARED_DATA / "vocab" / "train_vocab.txt")},
     ]
 
 
@@ -84,7 +88,8 @@ def reference_agents() -> list[dict]:
                     cap = ds["max"] if split == "val_unseen" else None
                     summary = evaluate.run_reference_agent(
                         kind, data_dir=ds["data_dir"], split=split, out=str(pathlib.Path(tmp) / "t.json"), seed=0,
-                        dataset=ds["dataset"], connectivity_dir=ds["connectivity"], max_episodes=cap)
+                        dataset=ds["dataset"], connectivity_dir=ds["connectivity"], max_episodes=cap,
+                        vocab=ds.get("vocab"))
                     rows.append({"data": ds["data"], "agent": kind, "split": split,
                                  "episodes": int(summary["num_episodes"]), "metrics": _metrics(summary)})
                     print(f"{ds['data']} {kind} {split}: SR {100 * summary['success_rate']:.1f}", file=sys.stderr)
@@ -123,6 +128,117 @@ def teacher() -> list[dict]:
     return rows
 
 
+def _bfs_hops(num: int, adjacency: list[list[int]], source: int) -> np.ndarray:
+    hops = np.full(num, -1, np.int64)
+    hops[source], frontier = 0, [source]
+    while frontier:
+        nxt = []
+        for u in frontier:
+            for v in adjacency[u]:
+                if hops[v] < 0:
+                    hops[v] = hops[u] + 1
+                    nxt.append(v)
+        frontier = nxt
+    return hops
+
+
+def planning_demand() -> list[dict]:
+    """What each data set's val_unseen episodes ask of a planner, from the graphs and the
+    reference paths alone (no model): how big the buildings and the agent's frontier are, how
+    many neighbours continue a shortest path to the goal, how often one wrong step leaves the
+    reference's next node out of the agent's neighbours (the local agent must step back; EGP may
+    jump to it), and how long paths and instructions are."""
+    from egp_jax.env.episodes import load_r2r_entries, split_path
+    from egp_jax.env.tokenizer import tokenize
+    from egp_jax.env.world import all_pairs_shortest_paths, connectivity_path, read_connectivity
+
+    _prepare_data()
+    rows = []
+    for label, data_dir in (("embedded benchmark", "data/synth"), ("real R2R", str(SHARED_DATA))):
+        entries = load_r2r_entries(split_path(data_dir, "val_unseen"))
+        scans = sorted({e["scan"] for e in entries})
+        graphs, dist, index, adjacency = {}, {}, {}, {}
+        for scan in scans:
+            g = read_connectivity(connectivity_path(pathlib.Path(data_dir) / "connectivity", scan))
+            graphs[scan] = g
+            lengths = np.linalg.norm(g.positions[g.edges[:, 0]] - g.positions[g.edges[:, 1]], axis=1)
+            dist[scan] = all_pairs_shortest_paths(g.num_viewpoints, g.edges, lengths)
+            index[scan] = {vp: i for i, vp in enumerate(g.viewpoint_ids)}
+            adj = [[] for _ in range(g.num_viewpoints)]
+            for a, b in g.edges:
+                adj[a].append(int(b))
+                adj[b].append(int(a))
+            adjacency[scan] = adj
+        sizes = [graphs[s].num_viewpoints for s in scans]
+        degrees = [len(n) for s in scans for n in adjacency[s]]
+        hops, metres, on_route, branching, frontier_end, deviations, leaves = [], [], [], [], [], 0, 0
+        for e in entries:
+            scan, path = e["scan"], [index[e["scan"]][vp] for vp in e["path"]]
+            adj, d = adjacency[scan], dist[scan]
+            goal = path[-1]
+            hops.append(len(path) - 1)
+            metres.append(sum(d[a, b] for a, b in zip(path, path[1:])))
+            seen, visited = set(), set()
+            for t, node in enumerate(path[:-1]):
+                visited.add(node)
+                seen |= set(adj[node])
+                branching.append(len(adj[node]))
+                on_route.append(sum(1 for n in adj[node] if abs(d[node, n] + d[n, goal] - d[node, goal]) < 1e-6))
+                reference_next = path[t + 1]
+                hop_from = {}
+                for wrong in adj[node]:
+                    if wrong == reference_next:
+                        continue
+                    deviations += 1
+                    if wrong not in hop_from:
+                        hop_from[wrong] = _bfs_hops(len(adj), adj, wrong)[reference_next]
+                    leaves += int(hop_from[wrong] > 1)
+            visited.add(goal)
+            seen |= set(adj[goal])
+            frontier_end.append(len(seen - visited))
+        instructions = [tokenize(text) for e in entries for text in e["instructions"]]
+        rows.append({
+            "data": label, "scans": len(scans), "episodes": len(entries),
+            "viewpoints_per_scan": float(np.mean(sizes)), "max_viewpoints": int(np.max(sizes)),
+            "degree_mean": float(np.mean(degrees)), "degree_max": int(np.max(degrees)),
+            "path_hops": float(np.mean(hops)), "path_m": float(np.mean(metres)),
+            "branching_on_path": float(np.mean(branching)),
+            "shortest_continuations": float(np.mean(on_route)),
+            "frontier_at_goal": float(np.mean(frontier_end)),
+            "deviation_leaves_neighbours": leaves / max(deviations, 1),
+            "instruction_tokens": float(np.mean([len(t) for t in instructions])),
+            "distinct_words_per_instruction": float(np.mean([len(set(t)) for t in instructions])),
+            "vocabulary_val_unseen": len({w for t in instructions for w in t}),
+        })
+        print(f"planning demand: {label} done", file=sys.stderr)
+    return rows
+
+
+PLANNING_ROWS = (
+    ("scans (val_unseen)", "scans", "{:d}"), ("episodes (paths)", "episodes", "{:d}"),
+    ("viewpoints per scan, mean / max", ("viewpoints_per_scan", "max_viewpoints"), "{:.1f} / {:d}"),
+    ("degree, mean / max", ("degree_mean", "degree_max"), "{:.2f} / {:d}"),
+    ("reference path, hops", "path_hops", "{:.2f}"), ("reference path, metres", "path_m", "{:.2f}"),
+    ("neighbours at a reference node", "branching_on_path", "{:.2f}"),
+    ("of them on a shortest path to the goal", "shortest_continuations", "{:.2f}"),
+    ("frontier nodes when the reference ends", "frontier_at_goal", "{:.2f}"),
+    ("one wrong step leaves the reference's next node out of the agent's neighbours",
+     "deviation_leaves_neighbours", "{:.1%}"),
+    ("instruction tokens", "instruction_tokens", "{:.1f}"),
+    ("distinct words per instruction", "distinct_words_per_instruction", "{:.1f}"),
+    ("vocabulary of the split's instructions", "vocabulary_val_unseen", "{:d}"),
+)
+
+
+def _render_planning(rows: list[dict]) -> list[str]:
+    lines = ["| measure | " + " | ".join(r["data"] for r in rows) + " |", "|---|" + "---|" * len(rows)]
+    for label, keys, fmt in PLANNING_ROWS:
+        keys = keys if isinstance(keys, tuple) else (keys,)
+        cells = [fmt.format(*[r[k] for k in keys]) for r in rows]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines
+
+
 DIAGNOSTICS = {
     "reference_agents": Diagnostic(
         "reference_agents", "Reference agents",
@@ -137,6 +253,13 @@ DIAGNOSTICS = {
         "(`Mode.TEACHER`), with the preset's own action space, graph and route walking: what a perfect imitator of "
         "that supervision would score, the ceiling of what the supervision teaches. Fresh parameters (they matter "
         f"only where top-K drops neighbours). R4R: val_unseen's first {R4R_MAX_UNSEEN:,} instructions.", teacher),
+    "planning_demand": Diagnostic(
+        "planning_demand", "What the data asks of a planner: the embedded benchmark against real R2R",
+        "From the graphs and the val_unseen reference paths alone, no model. Along each reference path: the "
+        "neighbours of each node, how many of them continue a shortest path to the goal, and, for every wrong "
+        "neighbour, whether the reference's next node is still a neighbour of it (if not, a local agent must step "
+        "back; EGP can jump there, since it was seen). The frontier: nodes seen and not visited once the reference "
+        "has been walked.", planning_demand, _render_planning),
 }
 
 
@@ -157,8 +280,10 @@ def render(record: dict) -> str:
                 + " | decisions | jumps / moves | backtracks / moves |")
     lines = [f"# {diag.title}", "", diag.note, "",
              f"Command: `{record['command']}`. Made {prov.get('time')} at commit {prov.get('commit')} on "
-             f"{prov.get('machine', {}).get('cpu')}; generated from `{record['name']}.json`.", "",
-             head, "|" + "---|" * (head.count("|") - 1)]
+             f"{prov.get('machine', {}).get('cpu')}; generated from `{record['name']}.json`.", ""]
+    if diag.render_rows is not None:
+        return "\n".join(lines + diag.render_rows(record["rows"])) + "\n"
+    lines += [head, "|" + "---|" * (head.count("|") - 1)]
     for row in record["rows"]:
         cells = [_fmt(keys[c], row["metrics"][keys[c]]) if keys[c] in row["metrics"] else "-" for c in COLUMNS]
         if teacher_cols:
