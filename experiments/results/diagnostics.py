@@ -3,6 +3,7 @@
     python -m experiments.results.diagnostics reference_agents   # stop / random / blind / shortest
     python -m experiments.results.diagnostics teacher            # each preset's supervision as actions
     python -m experiments.results.diagnostics planning_demand    # what the data asks of a planner
+    python -m experiments.results.diagnostics make_train         # `make train` in a fresh clone, timed
 
 Each writes `docs/results/diagnostics/<name>.json` (the rows, the command, `egp_jax.provenance`)
 and `<name>.md` (its table, generated from the JSON; `--report` rebuilds every `.md` from the
@@ -120,7 +121,7 @@ def teacher() -> list[dict]:
             rows.append({"data": data, "agent": name, "policy": cfg.agent.policy.value,
                          "supervision": cfg.rollout.supervision.value, "split": split,
                          "episodes": int(summary["num_episodes"]), "metrics": _metrics(summary),
-                         "decisions": {k: float(v) for k, v in summary["decisions"].items()}})
+                         "decisions": {k: None if v is None else float(v) for k, v in summary["decisions"].items()}})
             print(f"teacher {name} {split}: SR {100 * summary['success_rate']:.1f}", file=sys.stderr)
         from egp_jax import compiled
 
@@ -214,6 +215,51 @@ def planning_demand() -> list[dict]:
     return rows
 
 
+def make_train() -> list[dict]:
+    """`make train` in a fresh clone of this checkout's HEAD, timed as a whole (the virtual
+    environment, the embedded benchmark's generation, 800 training iterations, the final
+    evaluation), with its phases read from the run's log. Run it on an otherwise idle machine."""
+    import subprocess
+    import time
+
+    repo = pathlib.Path(__file__).resolve().parents[2]
+    with tempfile.TemporaryDirectory() as tmp:
+        clone = pathlib.Path(tmp) / "clone"
+        subprocess.run(["git", "clone", "-q", str(repo), str(clone)], check=True)
+        # The clone reads the real data at the same relative path as the checkout it came from.
+        shared = repo.parent / "shared"
+        if shared.exists():
+            (pathlib.Path(tmp) / "shared").symlink_to(shared)
+        env = {k: v for k, v in __import__("os").environ.items() if not k.startswith(("EGP_", "XLA_", "JAX_"))}
+        env["EGP_COMPILATION_CACHE"] = str(pathlib.Path(tmp) / "xla")  # cold: nothing compiled before
+        seconds = {}
+        for target in ("setup", "train"):  # `make train` runs `make setup` first: timed apart, then the rest
+            start = time.perf_counter()
+            done = subprocess.run(["make", target], cwd=clone, env=env, capture_output=True, text=True)
+            seconds[target] = time.perf_counter() - start
+            if done.returncode != 0:
+                raise RuntimeError(f"make {target} failed ({done.returncode}): {done.stderr[-2000:]}")
+        events = [json.loads(line) for line in (clone / "runs" / "synth" / "metrics.jsonl").read_text().splitlines()]
+        last_eval = [e for e in events if e["event"] == "eval"][-1]
+        return [{"wall_s": seconds["setup"] + seconds["train"], "setup_s": seconds["setup"],
+                 "train_s": seconds["train"], "iterations": last_eval["step"],
+                 "train_loop_s": [e for e in events if e["event"] == "train"][-1]["elapsed_s"],
+                 "compile_s": sum(e["compile_s"] for e in events if e["event"] == "compile"),
+                 "val_unseen_sr": last_eval["eval"]["val_unseen"]["success_rate"],
+                 "val_unseen_spl": last_eval["eval"]["val_unseen"]["spl"]}]
+
+
+def _render_make_train(rows: list[dict]) -> list[str]:
+    r = rows[0]
+    return ["| measure | value |", "|---|---|",
+            f"| `make train` in a fresh clone, wall time (venv, data, training, evaluation) | {r['wall_s'] / 60:.1f} min |",
+            f"| of it, `make setup` (the virtual environment) | {r['setup_s'] / 60:.1f} min |",
+            f"| of it, the training loop (from the first step to the last log window) | {r['train_loop_s'] / 60:.1f} min |",
+            f"| of it, compiling the train step | {r['compile_s']:.0f} s |",
+            f"| iterations | {r['iterations']} |",
+            f"| val_unseen SR / SPL at the last evaluation | {100 * r['val_unseen_sr']:.1f} / {100 * r['val_unseen_spl']:.1f} |"]
+
+
 PLANNING_ROWS = (
     ("scans (val_unseen)", "scans", "{:d}"), ("episodes (paths)", "episodes", "{:d}"),
     ("viewpoints per scan, mean / max", ("viewpoints_per_scan", "max_viewpoints"), "{:.1f} / {:d}"),
@@ -260,6 +306,12 @@ DIAGNOSTICS = {
         "neighbour, whether the reference's next node is still a neighbour of it (if not, a local agent must step "
         "back; EGP can jump there, since it was seen). The frontier: nodes seen and not visited once the reference "
         "has been walked.", planning_demand, _render_planning),
+    "make_train": Diagnostic(
+        "make_train", "`make train` in a fresh clone",
+        "A fresh `git clone` of the commit below, then `make train` timed as one process tree: the virtual "
+        "environment from requirements.txt, the embedded benchmark's generation, the `synth` preset's training "
+        "and its final evaluation, with a cold compilation cache, on an otherwise idle machine.", make_train,
+        _render_make_train),
 }
 
 
