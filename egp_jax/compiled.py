@@ -17,6 +17,8 @@ from typing import Callable, TypeVar
 
 import jax
 
+__all__ = ["F", "per_model_cache", "release_compiled_programs"]
+
 F = TypeVar("F", bound=Callable)
 _CACHES: list = []
 

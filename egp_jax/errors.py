@@ -9,6 +9,8 @@ import json
 import pathlib
 from typing import Any, TypeVar
 
+__all__ = ["E", "ConfigError", "DataError", "parse_enum", "read_json", "RunFolderError", "SubmissionError"]
+
 E = TypeVar("E", bound=enum.Enum)
 
 

@@ -9,5 +9,7 @@ no factorisation, so that is what the cells use here.
 """
 from flax import linen as nn
 
+__all__ = ["TORCH_RNN_INIT"]
+
 # U(-1/sqrt(fan_in), 1/sqrt(fan_in)): variance_scaling's uniform limit is sqrt(3 * scale / fan_in).
 TORCH_RNN_INIT = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")

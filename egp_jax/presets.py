@@ -30,6 +30,11 @@ from egp_jax.agent.supervision import Supervision
 from egp_jax.config import REQUIRED_FEATURES, Config, DataConfig, OptimConfig
 from egp_jax.planning.planner import PlannerConfig, PoolNorm
 
+__all__ = [
+    "PRESETS", "R2R", "R2R_AGENT", "R2R_CPU", "R2R_CPU_ABLATIONS", "R4R", "R4R_CPU", "SYNTH", "SYNTH_AGENT", "TINY",
+    "get", "names",
+]
+
 R2R_AGENT = AgentConfig(
     embed_dim=256, hidden_dim=512, visual_dim=512, node_dim=256,
     planner=PlannerConfig(num_proxies=6, pool_dim=32, plan_dim=256, pool_steps=3, plan_steps=3, num_channels=3),

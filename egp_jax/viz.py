@@ -38,6 +38,12 @@ from egp_jax.env.episodes import EpisodeBatch
 from egp_jax.env.world import SimParams
 from egp_jax.training import runs
 
+__all__ = [
+    "CHOSEN_COLOR", "FRONTIER_COLOR", "REFERENCE_COLOR", "VISITED_COLOR", "WORLD_COLOR", "draw_episode",
+    "graph_snapshots", "GraphSnapshot", "new_figure", "plot_learning_curves", "rollout_graphs", "save_png",
+    "visualize_run",
+]
+
 VISITED_COLOR = "#1f77b4"
 FRONTIER_COLOR = "#ff7f0e"
 CHOSEN_COLOR = "#d62728"

@@ -13,6 +13,8 @@ from __future__ import annotations
 import os
 import pathlib
 
+__all__ = ["FLAG", "enable_compilation_cache", "enable_default_compilation_cache", "single_threaded_eigen"]
+
 FLAG = "--xla_cpu_multi_thread_eigen=false"
 
 

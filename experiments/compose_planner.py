@@ -24,6 +24,8 @@ from egp_jax.planning.masking import masked_log_softmax
 from egp_jax.planning.planner import EGPPlanner, PlannerConfig
 from egp_jax.xla_setup import single_threaded_eigen
 
+__all__ = ["explored_grid", "GoalFinder", "main"]
+
 FEATURE_DIM, EDGE_DIM, SIDE = 8, 2, 6
 MAX_NODES, MAX_EDGES = graph_lib.default_capacity(max_decisions=4, max_degree=4)
 

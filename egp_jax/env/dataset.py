@@ -17,6 +17,11 @@ from egp_jax.env.tokenizer import Vocabulary
 from egp_jax.env.world import SimParams, World, load_world
 from egp_jax.errors import DataError
 
+__all__ = [
+    "SYNTH_INCOMPLETE_MARKER", "connectivity_dir", "DataConfig", "Dataset", "load_dataset", "load_vocab", "log",
+    "resolve_features",
+]
+
 log = logging.getLogger(__name__)
 
 

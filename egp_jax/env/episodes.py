@@ -29,6 +29,11 @@ from egp_jax.env.tokenizer import MAX_TOKENS, Vocabulary, tokenize
 from egp_jax.env.world import World
 from egp_jax.errors import DataError, read_json
 
+__all__ = [
+    "DATASETS", "OFFICIAL_R2R_INSTRUCTIONS", "build_episodes", "EpisodeBatch", "EpisodeSet", "instr_ids_of",
+    "load_r2r_entries", "load_split", "officially_scored", "resolve_path", "split_path", "validate_entries",
+]
+
 DATASETS = ("R2R", "R4R")
 
 

@@ -47,6 +47,11 @@ from egp_jax import fileio
 from egp_jax.env.world import FeatureTable, World
 from egp_jax.errors import DataError
 
+__all__ = [
+    "DEFAULT_SYNTHETIC_SIZE", "NUM_VIEWS", "TSV_FIELDNAMES", "ZERO_ROW", "detect_source", "FeatureLoadReport",
+    "FeatureSource", "load_features", "load_features_with_report", "synthetic_seed", "write_tsv",
+]
+
 NUM_VIEWS = 36
 ZERO_ROW = 0  # the shared all-zero row of every table: padding and not-required missing slots
 DEFAULT_SYNTHETIC_SIZE = 2048  # the ResNet-152 feature size the original code uses

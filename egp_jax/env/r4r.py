@@ -36,6 +36,8 @@ from egp_jax.env.episodes import load_r2r_entries, resolve_path, validate_entrie
 from egp_jax.env.world import World, load_world
 from egp_jax.errors import DataError
 
+__all__ = ["JOIN_DISTANCE", "build_r4r", "r4r_cli", "r4r_counts"]
+
 JOIN_DISTANCE = 3.0  # metres: the largest end-to-start gap that joins two R2R paths
 
 

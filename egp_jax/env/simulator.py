@@ -20,6 +20,11 @@ from flax import struct
 from egp_jax.env.episodes import EpisodeBatch
 from egp_jax.env.world import SimParams
 
+__all__ = [
+    "ANGLE_FEATURE_SIZE", "NUM_VIEWS", "angle_features", "end", "heading_to", "is_neighbor", "Observation",
+    "observe", "reset", "shortest_next", "SimState", "step", "view_index",
+]
+
 ANGLE_FEATURE_SIZE = 128  # sin/cos of relative heading and elevation, each tiled 32 times
 _ANGLE_TILE = ANGLE_FEATURE_SIZE // 4
 NUM_VIEWS = 36

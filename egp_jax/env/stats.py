@@ -24,6 +24,8 @@ from egp_jax.env.tokenizer import tokenize
 from egp_jax.env.world import available_scans, connectivity_path, read_connectivity
 from egp_jax.errors import DataError
 
+__all__ = ["SPLITS", "VOCAB_FILE", "compute_stats", "format_stats"]
+
 SPLITS = ("train", "val_seen", "val_unseen", "test")
 VOCAB_FILE = "vocab/train_vocab.txt"
 

@@ -25,6 +25,8 @@ import numpy as np
 from egp_jax import fileio
 from egp_jax.errors import DataError
 
+__all__ = ["EOS", "MAX_TOKENS", "PAD", "SPECIAL_TOKENS", "UNK", "tokenize", "Vocabulary"]
+
 PAD = "<PAD>"
 UNK = "<UNK>"
 EOS = "<EOS>"

@@ -14,6 +14,8 @@ from flax import struct
 
 from egp_jax.env.simulator import SimState
 
+__all__ = ["append", "start", "to_submission", "Trajectory"]
+
 
 @struct.dataclass
 class Trajectory:

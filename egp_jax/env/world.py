@@ -32,6 +32,11 @@ from flax import struct
 
 from egp_jax.errors import DataError
 
+__all__ = [
+    "MAX_DEGREE", "UNREACHABLE", "all_pairs_shortest_paths", "available_scans", "connectivity_path", "FeatureTable",
+    "load_world", "read_connectivity", "ScanGraph", "SimParams", "World",
+]
+
 MAX_DEGREE = 16  # the largest degree a World accepts (the real maximum is 13)
 UNREACHABLE = 1.0e6  # metres; the finite stand-in for "no path" in SimParams.distances
 

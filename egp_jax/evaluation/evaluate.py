@@ -38,6 +38,12 @@ from egp_jax.evaluation import reference_agents
 from egp_jax.training import parallel, runs
 from egp_jax.training import state as state_lib
 
+__all__ = [
+    "EPISODES_PER_SLOT", "decision_statistics", "decision_summary", "evaluate_run", "evaluate_split",
+    "evaluate_teacher", "format_table", "model_rollout_fn", "reference_rollout_fn", "reference_scan_hops",
+    "RolloutFn", "run_reference_agent", "SplitResult", "stream_slots", "write_result",
+]
+
 # (sim_params, batch, key) -> (trajectory [B, H], per-episode statistics {name: [B]})
 RolloutFn = Callable[[SimParams, EpisodeBatch, jax.Array], tuple[Trajectory, dict[str, jax.Array]]]
 

@@ -27,6 +27,11 @@ from flax import struct
 
 from egp_jax.env.world import SimParams
 
+__all__ = [
+    "SUCCESS_DISTANCE", "SUMMARY_KEYS", "batch_metrics", "compact", "dtw", "episode_metrics", "EpisodeMetrics",
+    "ndtw", "remove_repeats", "summarize",
+]
+
 SUCCESS_DISTANCE = 3.0  # metres: the success threshold, also the nDTW / CLS scale d_th
 SUMMARY_KEYS = (
     "num_episodes",

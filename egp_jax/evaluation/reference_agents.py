@@ -20,6 +20,8 @@ from egp_jax.env.simulator import Observation, SimState
 from egp_jax.env.world import SimParams
 from egp_jax.errors import parse_enum
 
+__all__ = ["RANDOM_HOPS", "reference_step", "ReferenceAgent", "rollout_reference", "straightest_candidate"]
+
 
 RANDOM_HOPS = 5  # the R2R paper's random baseline: a random heading, then 5 hops
 

@@ -38,6 +38,11 @@ from egp_jax.env.world import World, load_world
 from egp_jax.errors import DataError, SubmissionError, read_json
 from egp_jax.evaluation.metrics import SUCCESS_DISTANCE
 
+__all__ = [
+    "check_submission", "read_submission", "score_cli", "score_episode", "score_submission", "summarize_scores",
+    "trajectory_ids", "validate_submission", "write_submission",
+]
+
 _MAX_LISTED = 10  # instr_ids quoted in an error message
 
 

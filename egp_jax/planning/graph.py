@@ -40,6 +40,11 @@ from flax import struct
 
 from egp_jax.env.world import UNREACHABLE
 
+__all__ = [
+    "NO_ROUTE", "NUM_EDGE_TYPES", "capacity_at", "default_capacity", "EdgeType", "expand", "find_slot", "init",
+    "pad", "PlannerGraph", "route", "visit",
+]
+
 # Known-route distance where no route through visited nodes exists; the same finite stand-in as
 # the World's true distances, so the two can be compared and summed without inf arithmetic.
 NO_ROUTE = UNREACHABLE

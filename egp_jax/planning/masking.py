@@ -10,6 +10,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+__all__ = ["LARGE_NEGATIVE", "masked_log_softmax", "masked_mean", "masked_softmax"]
+
 # Finite stand-in for "log 0": far below any real logit, yet `LARGE_NEGATIVE - LARGE_NEGATIVE`
 # and `exp(LARGE_NEGATIVE)` stay finite in float32 (and bfloat16).
 LARGE_NEGATIVE = -1.0e9

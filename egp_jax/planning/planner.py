@@ -30,6 +30,8 @@ from egp_jax.planning.gnn import GNN, EdgeList, Incidence, edges_from_graph, ful
 from egp_jax.planning.graph import PlannerGraph
 from egp_jax.planning.masking import LARGE_NEGATIVE, masked_softmax
 
+__all__ = ["assignment", "EGPPlanner", "PlannerConfig", "PlannerOutput", "pool", "PoolNorm", "ProxyGraph"]
+
 
 class PoolNorm(enum.Enum):
     """Which axis the pooling softmax normalises."""

@@ -26,6 +26,8 @@ from egp_jax import presets as configs
 from egp_jax.planning import graph as graph_lib
 from egp_jax.training import train as train_lib
 
+__all__ = ["greedy_explorer", "main", "measure"]
+
 
 def greedy_explorer(neighbors: list[set[int]], start: int, decisions: int) -> tuple[int, int]:
     """(nodes, edges) of the graph after `decisions` greedy visits from `start`."""

@@ -6,6 +6,8 @@ import numpy as np
 
 from egp_jax.planning.graph import NUM_EDGE_TYPES, PlannerGraph
 
+__all__ = ["planner_graph", "random_graph_arrays"]
+
 
 def random_graph_arrays(num_graphs: int, n: int, e: int, node_dim: int, edge_dim: int, seed: int = 0) -> dict:
     """Random graphs filled to capacity ([B, ...] NumPy): half the nodes visited, every edge real."""

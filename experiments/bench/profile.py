@@ -37,6 +37,8 @@ from egp_jax.xla_setup import single_threaded_eigen
 from experiments.bench import graphs, trace, workload
 from experiments.bench.sections.presets import preset_step
 
+__all__ = ["main", "planner_step", "profile", "profile_preset_step", "profile_step"]
+
 
 def planner_step(nodes: int, batch: int, full_graph: bool = False):
     """The compiled forward + backward pass of the scaling benchmark, and its arguments."""

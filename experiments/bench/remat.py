@@ -32,6 +32,8 @@ from egp_jax.xla_setup import single_threaded_eigen
 from experiments.bench import workload
 from experiments.bench.harness import compile_timed, machine_info, memory_bytes
 
+__all__ = ["VARIANTS", "main", "measure", "summarise"]
+
 VARIANTS = ("plain", "remat")
 
 

@@ -19,6 +19,8 @@ import jax
 
 from egp_jax import fileio
 
+__all__ = ["label", "op_sources", "part", "step_part", "trace_op_times"]
+
 
 def op_sources(hlo_text: str) -> dict[str, str]:
     """HLO instruction name -> the `op_name` metadata of the JAX operation it came from.

@@ -10,6 +10,8 @@ from experiments.results.driver import run_table
 from experiments.results.overview import REPORTED_TABLES, write_overview
 from experiments.results.tables import TABLES, get_table
 
+__all__ = ["DEFAULT_RECORD", "main"]
+
 DEFAULT_RECORD = pathlib.Path("docs/results")
 
 

@@ -11,6 +11,8 @@ from experiments.results.report import write_report
 from experiments.results.runner import diagnose_jumps_off, measure_step_times, run_reference_seed, run_trained_seed
 from experiments.results.tables import Row, Table, get_table
 
+__all__ = ["run_table"]
+
 
 def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, only: list[str] | None = None,
               seeds: int | None = None, data_dir: str | None = None, report_only: bool = False,

@@ -14,6 +14,11 @@ from egp_jax.config import Config
 from experiments.results.schema import SCHEMA_VERSION, SeedRecord, StepTimes, TableFile
 from experiments.results.tables import Row, Table
 
+__all__ = [
+    "FINGERPRINT_LATER_FIELDS", "FINGERPRINT_SKIP", "RECORD_VERSION", "fingerprint", "Records", "row_config",
+    "row_fingerprint", "select_metric",
+]
+
 RECORD_VERSION = SCHEMA_VERSION  # the version `Records` writes (`schema.TableFile`)
 
 

@@ -24,6 +24,12 @@ from experiments.results.schema import Provenance, RowStepTime, SeedRecord, Spli
 from experiments.results.tables import METRICS, SCORE_SPLIT, Budget, Row, Table
 from experiments.steps import build_train_step
 
+__all__ = [
+    "CONVERGED_FRACTION", "JUMPS_OFF", "best_evaluation", "converged", "diagnose_jumps_off", "eval_curve",
+    "evaluate_best", "last_quarter_mean", "measure_step_times", "next_budget", "run_reference_seed",
+    "run_trained_seed", "train_to_convergence",
+]
+
 CONVERGED_FRACTION = 0.75  # the best evaluation must lie in this first fraction of the run
 
 

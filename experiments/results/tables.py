@@ -8,6 +8,11 @@ from typing import Callable
 
 from egp_jax import fileio
 
+__all__ = [
+    "METRICS", "SCORE_SPLIT", "SHARED_DATA", "TABLES", "Budget", "get_table", "prepare_r4r", "prepare_real_features",
+    "Row", "Table",
+]
+
 SCORE_SPLIT = "val_unseen"
 # The metrics a report can show: (column, summary key, scale to the printed unit).
 METRICS = [("TL", "trajectory_length", 1.0), ("NE", "nav_error", 1.0), ("SR", "success_rate", 100.0),

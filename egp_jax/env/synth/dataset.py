@@ -50,6 +50,12 @@ from egp_jax.env.synth import features as synth_features
 from egp_jax.env.synth import houses, instructions, objects, paths
 from egp_jax.env.tokenizer import Vocabulary
 
+__all__ = [
+    "FEATURES_NPZ", "FEATURES_TSV", "FLOOR_WEIGHTS", "GENERATOR_NAME", "GENERATOR_VERSION", "INSTRUCTIONS_PER_PATH",
+    "MANIFEST", "SIZES", "SPLITS", "VOCAB_FILE", "VOCAB_MIN_COUNT", "Building", "check_complete",
+    "connectivity_entries", "generate", "make_building", "size_preset", "SizePreset",
+]
+
 GENERATOR_VERSION = "1"
 SPLITS = ("train", "val_seen", "val_unseen", "test")
 FEATURES_NPZ = "features/synth_features.npz"

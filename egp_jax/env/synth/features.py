@@ -32,6 +32,11 @@ import numpy as np
 from egp_jax.env.synth.houses import FloorPlan, NavGraph, RoomType, first_wall_hit, line_of_sight
 from egp_jax.env.synth.objects import OBJECT_KINDS, ObjectSet
 
+__all__ = [
+    "DEFAULT_FEATURE_SIZE", "ELEVATIONS", "HEADINGS", "NOISE_STD", "NUM_HEADINGS", "NUM_VIEWS", "Palette", "palette",
+    "room_embeddings", "view_features",
+]
+
 DEFAULT_FEATURE_SIZE = 64
 NUM_VIEWS = 36
 NUM_HEADINGS = 12

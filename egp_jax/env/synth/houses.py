@@ -35,6 +35,13 @@ import math
 
 import numpy as np
 
+__all__ = [
+    "CAMERA_HEIGHT", "DOOR_WIDTH", "EDGE_RADIUS", "EXCLUDED_FRACTION", "MAX_DEGREE", "OPENING_WIDTH", "R",
+    "REPAIR_RADIUS", "ROOM_WIDTH", "VIEWPOINT_SPACING", "VISIBLE_RADIUS", "WALL_INSET", "Door", "first_wall_hit",
+    "FloorKind", "FloorPlan", "heading_of", "line_of_sight", "make_floor_plan", "make_nav_graph", "NavGraph",
+    "pose_matrix", "Room", "RoomType", "round_sig",
+]
+
 VIEWPOINT_SPACING = 2.1  # metres between grid viewpoints in a room (real scans: about 2 m)
 EDGE_RADIUS = 3.3  # metres: longest edge made by line of sight (real mean edge 2.3 m)
 REPAIR_RADIUS = 4.5  # metres: longest edge added across a door that no edge crosses yet

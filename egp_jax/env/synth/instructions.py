@@ -37,6 +37,9 @@ from egp_jax.env.synth.houses import FloorPlan, NavGraph, RoomType, heading_of, 
 from egp_jax.env.synth.objects import OBJECT_KINDS, ObjectSet
 from egp_jax.env.tokenizer import tokenize
 
+__all__ = ["OBJECT_NAMES", "ROOM_NAMES", "Action", "analyze_route", "describe", "realize", "turn_category",
+           "vocabulary"]
+
 R = RoomType
 
 ROOM_NAMES = {

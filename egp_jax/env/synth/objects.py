@@ -15,6 +15,11 @@ import numpy as np
 
 from egp_jax.env.synth.houses import FloorPlan, RoomType
 
+__all__ = [
+    "ANYWHERE", "OBJECT_INDEX", "OBJECT_KINDS", "R", "ROOM_OBJECTS", "STAIRCASE", "ObjectKind", "ObjectSet",
+    "place_objects", "Placement",
+]
+
 R = RoomType
 
 

@@ -17,6 +17,8 @@ import numpy as np
 from egp_jax.env.synth.houses import FloorPlan, NavGraph, RoomType
 from egp_jax.env.world import all_pairs_shortest_paths
 
+__all__ = ["DISTANCE_RANGE", "HOP_WEIGHTS", "PathSample", "room_changes", "Routes", "sample_paths", "shortest_routes"]
+
 HOP_WEIGHTS = {3: 0.04, 4: 0.34, 5: 0.30, 6: 0.32}  # hops -> share (4 to 7 viewpoints)
 DISTANCE_RANGE = (5.0, 20.0)  # metres
 _KEEP_BY_ROOM_CHANGES = (0.15, 0.7, 1.0)  # by 0, 1, 2+ room changes along the path
