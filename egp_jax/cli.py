@@ -66,8 +66,14 @@ def _cmd_agent(args):
 def _cmd_train(args):
     from egp_jax import config as config_lib
     from egp_jax import presets as configs
-    from egp_jax.training import train
+    from egp_jax.training import distributed, train
 
+    hosts = {"--coordinator": args.coordinator, "--num-processes": args.num_processes, "--process-id": args.process_id}
+    if not args.distributed and any(v is not None for v in hosts.values()):
+        given = ", ".join(k for k, v in hosts.items() if v is not None)
+        raise ValueError(f"{given} without --distributed (they say how the processes of a --distributed run meet)")
+    if args.distributed:  # before anything touches a device (docs/distributed.md)
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     xla_setup.enable_default_compilation_cache()
 
     cfg = configs.get(args.config)
@@ -78,9 +84,13 @@ def _cmd_train(args):
         sets.append(f"num_iterations={args.iterations}")
     if args.devices is not None:
         sets.append(f"devices={args.devices}")
+    elif args.distributed:
+        sets.append("devices=0")  # every device of every process
     cfg = config_lib.override(cfg, sets)
     out = train.train(cfg, run_dir=args.run, resume=args.resume, restart=args.restart,
                       generate_data=not args.no_generate)
+    if not distributed.is_primary():
+        return  # process 0 draws
     from egp_jax import viz  # the caller draws: the library's train() imports no pictures
     from egp_jax.training import runs
 
@@ -206,9 +216,18 @@ def build_parser() -> argparse.ArgumentParser:
     how.add_argument("--restart", action="store_true",
                      help="move the run folder's previous run aside (into restarted/<time>/) and start over")
     p.add_argument("--iterations", type=_positive_int, default=None)
-    p.add_argument("--devices", type=_count, default=None, help="data-parallel devices (0 = all)")
+    p.add_argument("--devices", type=_count, default=None,
+                   help="data-parallel devices (0 = all; with --distributed all of every process, the default)")
     p.add_argument("--no-generate", action="store_true", help="fail instead of generating missing synth data")
     p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override any config field")
+    p.add_argument("--distributed", action="store_true",
+                   help="one of several processes (hosts) training one run: joins them (jax.distributed.initialize) "
+                        "first; run the same command in every process (docs/distributed.md)")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="with --distributed: process 0's address (default: detected, e.g. SLURM, Open MPI, "
+                        "or JAX_COORDINATOR_ADDRESS)")
+    p.add_argument("--num-processes", type=_positive_int, default=None, help="with --distributed (default: detected)")
+    p.add_argument("--process-id", type=_count, default=None, help="with --distributed (default: detected)")
     p.set_defaults(fn=_cmd_train)
 
     p = sub.add_parser("eval", help="evaluate a run's checkpoint on whole splits")

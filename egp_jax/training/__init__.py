@@ -1,3 +1,3 @@
-"""Training: the jitted train step and loop, run folders, orbax checkpoints and data-parallel
-sharding.
+"""Training: the jitted train step and loop, run folders, orbax checkpoints, data-parallel
+sharding, several processes (hosts), TensorBoard event files.
 """

@@ -19,7 +19,12 @@ file's size and SHA-256, and free-form `info` (the score, the wall time). A step
 missing (the process died during the save), whose files are missing, truncated or altered, or
 that orbax cannot read (a changed array shape, another library version), is reported with a
 `CheckpointWarning` naming its folder and skipped: `restore_newest` falls back to the previous
-good step, never loads a damaged one, and can list each skipped step and why. Not jittable.
+good step, never loads a damaged one, and can list each skipped step and why.
+
+Several processes (`egp_jax.training.distributed`): every process calls each save, restore and
+deletion (orbax's are collective, process 0 writes), process 0 alone writes the integrity
+records, and every process decides what to delete from the same folder state: a barrier
+stands between reading the folder and the first deletion, and after each record. Not jittable.
 """
 from __future__ import annotations
 
@@ -33,6 +38,7 @@ import jax
 import orbax.checkpoint as ocp
 
 from egp_jax import fileio
+from egp_jax.training import distributed
 
 INTEGRITY_FILE = "egp_integrity.json"
 LATEST_DIR = "checkpoints"
@@ -147,6 +153,7 @@ class CheckpointStore:
         step = int(step)
         if step in self.steps():
             problem, _ = verify(self.step_dir(step))
+            distributed.barrier(f"egp_jax:checkpoint:{self.directory.name}:checked")  # all read before any deletes
             if problem is None:
                 self._prune(step)
                 return self.step_dir(step)
@@ -155,7 +162,9 @@ class CheckpointStore:
         self._manager.save(step, args=ocp.args.StandardSave(tree), force=True)
         self._manager.wait_until_finished()
         fileio.fault_point(f"save:{self.directory.name}")
-        write_integrity(self.step_dir(step), dict(info or {}))
+        if distributed.is_primary():
+            write_integrity(self.step_dir(step), dict(info or {}))
+        distributed.barrier(f"egp_jax:checkpoint:{self.directory.name}:recorded")  # every process sees the record
         self._prune(step)
         return self.step_dir(step)
 
@@ -165,6 +174,7 @@ class CheckpointStore:
         older = [s for s in self.steps() if s < newest]
         intact = [s for s in reversed(older) if verify(self.step_dir(s))[0] is None]
         keep = set(intact[: self.max_to_keep - 1])
+        distributed.barrier(f"egp_jax:checkpoint:{self.directory.name}:pruning")  # all read before any deletes
         for s in older:
             if s not in keep:
                 self._manager.delete(s)
@@ -172,6 +182,7 @@ class CheckpointStore:
     def drop_after(self, step: int) -> list[int]:
         """Deletes the steps after `step` (a resumed run's lost part, which it replays); returns them."""
         dropped = [s for s in self.steps() if s > step]
+        distributed.barrier(f"egp_jax:checkpoint:{self.directory.name}:dropping")  # all read before any deletes
         for s in dropped:
             self._manager.delete(s)
         return dropped

@@ -13,7 +13,13 @@ score split's `select_metric` (SPL unless the config says otherwise). A run fold
   `RunFolderError` naming each step and why, and changes nothing;
 * config.json and the cut-back log are written atomically, the log is fsynced before every
   checkpoint, and a log line that is not an event is kept aside (`metrics.bad.jsonl`), never
-  silently dropped.
+  silently dropped;
+* the log's scalars are also TensorBoard event files in `tensorboard/`, rewritten from the log
+  at every start (`egp_jax.training.tensorboard`).
+
+Several processes (`egp_jax.training.distributed`): every process runs `train` alike, feeds its
+own rows of each batch and takes part in every checkpoint; process 0 alone writes the folder's
+files and prints, and each process evaluates whole splits on its own devices.
 """
 from __future__ import annotations
 
@@ -38,7 +44,7 @@ from egp_jax.env.episodes import EpisodeSet
 from egp_jax.errors import DataError, RunFolderError
 from egp_jax.evaluation import evaluate
 from egp_jax.training import checkpoint as checkpoint_lib
-from egp_jax.training import parallel
+from egp_jax.training import distributed, parallel, tensorboard
 from egp_jax.training.runs import (
     BAD_LINES_FILE,
     CONFIG_FILE,
@@ -156,8 +162,9 @@ class _Window:
 
 
 def _evaluate(agent, cfg, train_state, dataset, mesh, key) -> dict[str, evaluate.SplitResult]:
-    fn = evaluate.model_rollout_fn(
-        agent, cfg.rollout, train_state.params, evaluate.stream_slots(cfg.eval_batch_size, mesh))
+    # Several processes: each one evaluates whole splits on its own devices (one process: as is).
+    params, mesh = parallel.process_local(train_state.params, mesh), parallel.local_mesh(mesh)
+    fn = evaluate.model_rollout_fn(agent, cfg.rollout, params, evaluate.stream_slots(cfg.eval_batch_size, mesh))
     return {
         split: evaluate.evaluate_split(
             fn, dataset, split, batch_size=cfg.eval_batch_size, key=key,
@@ -215,17 +222,21 @@ def train(
     mesh = parallel.make_mesh(cfg.devices)
     parallel.check_batch_size(cfg.batch_size, mesh)
     parallel.check_batch_size(cfg.eval_batch_size, mesh, "eval_batch_size")
-    if restart:
+    primary = distributed.is_primary()  # the process that writes the folder (the only one, mostly)
+    distributed.barrier("egp_jax:train:opened")  # every process read the folder before it changes
+    if restart and primary:
         moved = move_run_aside(run_dir)
         if moved is not None:
             print(f"{run_dir}: the previous run was moved to {moved}", file=sys.stderr)
     train_state, start, best = _restore(cfg, dataset, run_dir, mesh, resume)
+    distributed.barrier("egp_jax:train:restored")
     # Nothing was written so far: the folder is changed only once the run can go on.
-    run_dir.mkdir(parents=True, exist_ok=True)
-    for tmp in fileio.stale_temporaries(run_dir):  # a killed write's temporary file, never a whole one
-        tmp.unlink()
-    fileio.atomic_write_text(run_dir / CONFIG_FILE, config_lib.to_json(cfg))
-    _cut_log(run_dir, start)
+    if primary:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        for tmp in fileio.stale_temporaries(run_dir):  # a killed write's temporary file, never a whole one
+            tmp.unlink()
+        fileio.atomic_write_text(run_dir / CONFIG_FILE, config_lib.to_json(cfg))
+        _cut_log(run_dir, start)
     ckpts = checkpoint_lib.RunCheckpoints(run_dir, cfg.max_checkpoints)
     if start > 0:
         ckpts.best.drop_after(start)  # the lost part of the run's best, which the replay recomputes
@@ -246,7 +257,8 @@ def _open_run(cfg: Config, run_dir: pathlib.Path, resume: bool, restart: bool, g
         raise RunFolderError(
             f"{run_dir} already holds a run ({', '.join(found)}): pass --resume to continue it, --restart to move "
             "it aside and start over, or choose another --run")
-    dataset = prepare_dataset(cfg, generate_data=generate_data, progress=progress)
+    with distributed.primary_first("egp_jax:train:data"):  # process 0 generates missing synth data
+        dataset = prepare_dataset(cfg, generate_data=generate_data, progress=progress and distributed.is_primary())
     cfg = effective_config(cfg, dataset)
     config_path = run_dir / CONFIG_FILE
     if resume and config_path.is_file():
@@ -345,8 +357,10 @@ def _step_loop(cfg: Config, dataset: Dataset, mesh: jax.sharding.Mesh, train_sta
         len(train_set), cfg.data.max_train_episodes)
     sim_params = parallel.replicate(dataset.sim_params, mesh)
     step_fn = hooks.step_fn = make_compacting_train_step(hooks.agent, cfg.rollout, cfg.optim, mesh)
+    rows = parallel.process_rows(cfg.batch_size, mesh)  # this process's rows of each batch (all, on one process)
     for step in range(start, cfg.num_iterations):
-        batch = parallel.shard_batch(train_set.batch(batch_indices(cfg.seed, step, num_train, cfg.batch_size)), mesh)
+        indices = batch_indices(cfg.seed, step, num_train, cfg.batch_size)[rows]
+        batch = parallel.shard_process_batch(train_set.batch(indices), mesh, cfg.batch_size)
         train_state, metrics = step_fn(train_state, sim_params, batch)
         hooks.after_step(step + 1, train_state, metrics)
     return train_state
@@ -360,9 +374,13 @@ class _Hooks:
                  mesh: jax.sharding.Mesh, agent, best: dict, start: int, progress: bool):
         self.cfg, self.dataset, self.ckpts, self.mesh, self.agent, self.best = cfg, dataset, ckpts, mesh, agent, best
         self.events_path = run_dir / METRICS_FILE
+        self.primary = distributed.is_primary()  # the other processes log nothing
+        # The log's scalars for TensorBoard, its files rewritten from the log (cut back to `start`).
+        self.board = tensorboard.EventWriter(run_dir / tensorboard.TENSORBOARD_DIR, read_events(self.events_path)) \
+            if self.primary else None
         self.key = eval_key(cfg)
-        self.bar = tqdm.tqdm(total=cfg.num_iterations, initial=start, desc=f"train {cfg.name}", disable=not progress,
-                             dynamic_ncols=True)
+        self.bar = tqdm.tqdm(total=cfg.num_iterations, initial=start, desc=f"train {cfg.name}",
+                             disable=not (progress and self.primary), dynamic_ncols=True)
         self.postfix: dict[str, str] = {}  # loss, episodes/s, and the latest SR / SPL on the score split
         self.t0 = time.perf_counter()
         self.window = _Window()
@@ -371,7 +389,10 @@ class _Hooks:
         self.step_fn = None  # the train step (`_step_loop`): its compaction counters go into the train events
 
     def log(self, event: dict) -> None:
+        if not self.primary:
+            return
         fileio.append_line(self.events_path, json.dumps(event, sort_keys=True))
+        self.board.write(event)
 
     def after_step(self, done: int, train_state: TrainState, metrics: StepMetrics) -> None:
         cfg, window = self.cfg, self.window
@@ -398,6 +419,7 @@ class _Hooks:
     def end_window(self, done: int) -> None:
         summary = self.window.summary(self.cfg.batch_size)
         self.log({"event": "train", "step": done, "time": time.time(), "elapsed_s": time.perf_counter() - self.t0,
+                  "learning_rate": self.cfg.optim.learning_rate,  # constant (`state.make_optimizer`)
                   **summary, **(self.step_fn.log_fields() if self.step_fn is not None else {})})
         self.postfix.update(loss=f"{summary['loss']:.3f}", eps=f"{summary['episodes_per_s']:.1f}")
         self.bar.set_postfix(self.postfix)
@@ -414,7 +436,7 @@ class _Hooks:
         self.postfix.update(SR=f"{100 * s['success_rate']:.1f}", SPL=f"{100 * s['spl']:.1f}")
         self.bar.set_postfix(self.postfix)
         metric = self.cfg.select_metric
-        if s[metric] > self.best["score"]:
+        if distributed.primary_decides(s[metric] > self.best["score"]):  # every process saves, or none
             fileio.fsync_path(self.events_path)
             self.ckpts.best.save(done, train_state, {"score": s[metric], "metric": metric, "split": split,
                                                      "time": time.time()})
@@ -423,6 +445,8 @@ class _Hooks:
 
     def close(self) -> None:
         self.bar.close()
+        if self.board is not None:
+            self.board.close()
         self.ckpts.close()
 
 
@@ -434,14 +458,16 @@ def _finish(cfg: Config, dataset: Dataset, run_dir: pathlib.Path, mesh: jax.shar
     last_results = hooks.last_results
     if last_results is None:  # resumed at the end: evaluate what was restored
         last_results = _evaluate(hooks.agent, cfg, train_state, dataset, mesh, hooks.key)
-    files = {split: evaluate.write_result(result, run_dir / "eval", "final") for split, result in last_results.items()}
+    files = {split: evaluate.write_result(result, run_dir / "eval", "final")
+             for split, result in last_results.items()} if hooks.primary else {}
     reference = _reference_results(cfg, dataset, hooks.key)
     final = {split: r.summary for split, r in last_results.items()}
     table = {**final, **{f"random:{k}": v for k, v in reference.items()}}
     best = hooks.best
-    print(f"\n{cfg.name}: step {int(train_state.step)}, best {best['split']} {SELECT_METRICS[cfg.select_metric]} "
-          f"{best['score']:.3f} at step {best['step']}")
-    print(evaluate.format_table(table))
+    if hooks.primary:
+        print(f"\n{cfg.name}: step {int(train_state.step)}, best {best['split']} "
+              f"{SELECT_METRICS[cfg.select_metric]} {best['score']:.3f} at step {best['step']}")
+        print(evaluate.format_table(table))
     train_events = [e for e in read_events(hooks.events_path) if e.get("event") == "train"]
     return {
         "run_dir": str(run_dir),
