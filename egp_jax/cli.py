@@ -64,29 +64,20 @@ def _cmd_agent(args):
 
 
 def _cmd_train(args):
-    from egp_jax import config as config_lib
-    from egp_jax import presets as configs
+    from egp_jax import presets
     from egp_jax.training import distributed, train
 
     hosts = {"--coordinator": args.coordinator, "--num-processes": args.num_processes, "--process-id": args.process_id}
     if not args.distributed and any(v is not None for v in hosts.values()):
         given = ", ".join(k for k, v in hosts.items() if v is not None)
         raise ValueError(f"{given} without --distributed (they say how the processes of a --distributed run meet)")
+    # The config first: a mistake costs one line before anything starts or is written.
+    devices = args.devices if args.devices is not None else (0 if args.distributed else None)  # 0: every device
+    cfg = presets.resolve(args.config, args.set or [], data_dir=args.data, iterations=args.iterations,
+                          devices=devices)
     if args.distributed:  # before anything touches a device (docs/distributed.md)
         distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     xla_setup.enable_default_compilation_cache()
-
-    cfg = configs.get(args.config)
-    sets = list(args.set or [])
-    if args.data:
-        sets.append(f"data.data_dir={args.data}")
-    if args.iterations is not None:
-        sets.append(f"num_iterations={args.iterations}")
-    if args.devices is not None:
-        sets.append(f"devices={args.devices}")
-    elif args.distributed:
-        sets.append("devices=0")  # every device of every process
-    cfg = config_lib.override(cfg, sets)
     out = train.train(cfg, run_dir=args.run, resume=args.resume, restart=args.restart,
                       generate_data=not args.no_generate)
     if not distributed.is_primary():
@@ -99,31 +90,28 @@ def _cmd_train(args):
 
 
 def _cmd_eval(args):
-    from egp_jax.evaluation import evaluate
+    from egp_jax.training import run_evaluation
 
     xla_setup.enable_default_compilation_cache()
 
-    evaluate.evaluate_run(
+    run_evaluation.evaluate_run(
         args.run, splits=args.split, checkpoint=args.checkpoint, out_dir=args.out, devices=args.devices,
     )
 
 
 def _cmd_teacher(args):
-    from egp_jax import config as config_lib
-    from egp_jax import presets as configs
+    from egp_jax import presets
     from egp_jax.env.dataset import load_dataset
     from egp_jax.evaluation import evaluate
+    from egp_jax.training import run_evaluation
     from egp_jax.training import state as state_lib
 
+    cfg = presets.resolve(args.config, args.set or [], data_dir=args.data)
     xla_setup.enable_default_compilation_cache()
-
-    cfg = configs.get(args.config)
-    sets = list(args.set or []) + ([f"data.data_dir={args.data}"] if args.data else [])
-    cfg = config_lib.override(cfg, sets)
     splits = args.split or list(cfg.data.eval_splits)
     dataset = load_dataset(cfg.data, splits, progress=not args.quiet)
     cfg = state_lib.effective_config(cfg, dataset)
-    summaries = evaluate.evaluate_teacher(cfg, dataset, splits, max_episodes=args.max_episodes, out_dir=args.out,
+    summaries = run_evaluation.evaluate_teacher(cfg, dataset, splits, max_episodes=args.max_episodes, out_dir=args.out,
                                           progress=not args.quiet)
     print(f"teacher of {cfg.name} (policy {cfg.agent.policy.value}, supervision {cfg.rollout.supervision.value})")
     print(evaluate.format_table(summaries))

@@ -163,9 +163,9 @@ def _decode(tp: Any, value: Any, where: str) -> Any:
         kwargs = {}
         for k, v in value.items():
             if k.endswith("dtype"):
-                try:
-                    kwargs[k] = jnp.dtype(v)
-                except TypeError:
+                try:  # the jnp scalar type, as the presets write it: equal and of equal hash
+                    kwargs[k] = getattr(jnp, jnp.dtype(v).name)
+                except (TypeError, AttributeError):
                     raise ConfigError(f"{_label(f'{where}.{k}')}: {v!r} is not a dtype") from None
             else:
                 kwargs[k] = _decode(hints[k], v, f"{where}.{k}")

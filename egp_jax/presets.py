@@ -23,6 +23,9 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Sequence
+
+from egp_jax import config as config_lib
 
 from egp_jax.agent.networks import AgentConfig, PolicyKind
 from egp_jax.agent.rollout import RolloutConfig
@@ -32,7 +35,7 @@ from egp_jax.planning.planner import PlannerConfig, PoolNorm
 
 __all__ = [
     "PRESETS", "R2R", "R2R_AGENT", "R2R_CPU", "R2R_CPU_ABLATIONS", "R4R", "R4R_CPU", "SYNTH", "SYNTH_AGENT", "TINY",
-    "get", "names",
+    "get", "names", "resolve",
 ]
 
 R2R_AGENT = AgentConfig(
@@ -208,4 +211,22 @@ def get(name: str) -> Config:
 
 def names() -> list[str]:
     return sorted(PRESETS)
+
+
+def resolve(name: str, overrides: Sequence[str] = (), *, data_dir: str | None = None, seed: int | None = None,
+            iterations: int | None = None, devices: int | None = None) -> Config:
+    """A run's config, the one way it is built: preset `name`, then the `field.path=value`
+    `overrides` in order, then the data folder, seed, iteration count and devices where given;
+    validated (`Config.validate`).
+
+    Raises:
+      ValueError: an unknown preset (listing the valid ones); `ConfigError` (a ValueError): an
+        unknown field or a value of the wrong type or out of range, naming the field.
+    """
+    sets = list(overrides)
+    for field, value in (("data.data_dir", data_dir), ("seed", seed), ("num_iterations", iterations),
+                         ("devices", devices)):
+        if value is not None:
+            sets.append(f"{field}={value}")
+    return config_lib.override(get(name), sets)
 

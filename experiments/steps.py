@@ -15,7 +15,8 @@ from egp_jax.agent.networks import Agent
 from egp_jax.config import Config
 from egp_jax.env.episodes import EpisodeBatch
 from egp_jax.env.world import SimParams
-from egp_jax.training import parallel, runs, train
+from egp_jax import parallel
+from egp_jax.training import runs, train
 from egp_jax.training import state as state_lib
 
 __all__ = ["TrainStep", "build_train_step"]

@@ -18,7 +18,8 @@ import pytest
 from egp_jax import config as config_lib
 from egp_jax import presets
 from egp_jax.env import synth
-from egp_jax.training import checkpoint, distributed, parallel, runs, tensorboard, train
+from egp_jax import parallel
+from egp_jax.training import checkpoint, distributed, runs, tensorboard, train
 from egp_jax.training import state as state_lib
 from tests.test_parallel import adam_first_step, clipped_gradient, one_step, tiny
 from tests.test_tensorboard import assert_board_is_the_log
@@ -52,7 +53,8 @@ STEP_DRIVER = textwrap.dedent("""
 
     import jax, optax
     from egp_jax import cli, xla_setup
-    from egp_jax.training import parallel, train
+    from egp_jax import parallel
+    from egp_jax.training import train
     from egp_jax.training import state as state_lib
     from tests.test_distributed import step_config
     xla_setup.enable_default_compilation_cache()  # the session's folder, inherited (tests/conftest.py)

@@ -15,7 +15,7 @@ import sys
 
 import pytest
 
-from egp_jax.training import checkpoint, runs
+from egp_jax.training import checkpoint, runs, tensorboard
 from experiments.bench import performance_doc
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -23,7 +23,8 @@ SHARED = REPO.parent / "shared"
 NOT_CHECKED = ("docs/notes/",)
 # Run-time outputs and generated data: named in the docs, made by the commands, never committed
 # (the run and data folders, and the entries of a run folder).
-OUTPUT_ROOTS = ("runs", "data", checkpoint.LATEST_DIR, checkpoint.BEST_DIR, runs.RESTARTED_DIR, "eval")
+OUTPUT_ROOTS = ("runs", "data", checkpoint.LATEST_DIR, checkpoint.BEST_DIR, runs.RESTARTED_DIR, "eval",
+                tensorboard.TENSORBOARD_DIR)
 PATH_SUFFIXES = (".py", ".md", ".json", ".png", ".txt", ".cff")
 SKIP_WALK = {".git", ".venv", "runs", "data", "__pycache__", ".pytest_cache", "cache"}
 SNIPPET_TIMEOUT_S = 600  # generous: the planner example compiled in ~20 s (tests' XLA settings, loaded 2 cores)

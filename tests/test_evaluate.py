@@ -11,13 +11,14 @@ import pytest
 from egp_jax import cli
 from egp_jax.agent import rollout as rollout_lib
 from egp_jax import config as config_lib
-from egp_jax import presets as configs
+from egp_jax import presets
 from egp_jax.env import synth
 from egp_jax.env.dataset import DataConfig, load_dataset
 from egp_jax.env.episodes import load_r2r_entries, split_path
 from egp_jax.env.world import load_world
 from egp_jax.evaluation import evaluate, scoring
-from egp_jax.training import checkpoint, parallel, runs, train
+from egp_jax import parallel
+from egp_jax.training import checkpoint, run_evaluation, runs, train
 from egp_jax.training import state as state_lib
 
 SPLITS = ("val_seen", "val_unseen")
@@ -113,7 +114,7 @@ def test_format_table_rows_and_scale():
 
 def make_run(data_dir: pathlib.Path, run_dir: pathlib.Path) -> config_lib.Config:
     """A run folder holding an untrained tiny model at step 0 (no training compile needed)."""
-    cfg = configs.get("tiny")
+    cfg = presets.get("tiny")
     cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=str(data_dir)), eval_batch_size=8)
     dataset = train.prepare_dataset(cfg, progress=False)
     cfg = state_lib.effective_config(cfg, dataset)
@@ -134,7 +135,7 @@ def run_dir(data_dir, tmp_path_factory):
 
 def test_evaluate_run_writes_scorable_files_and_repeats(run_dir, data_dir, tmp_path, capsys):
     with pytest.warns(checkpoint.CheckpointWarning, match="no intact best checkpoint"):
-        first = evaluate.evaluate_run(run_dir, out_dir=tmp_path / "a", progress=False)
+        first = run_evaluation.evaluate_run(run_dir, out_dir=tmp_path / "a", progress=False)
     table = capsys.readouterr().out
     assert "SPL" in table and "val_unseen" in table and "step 0" in table
     assert set(first) == set(SPLITS)
@@ -148,14 +149,14 @@ def test_evaluate_run_writes_scorable_files_and_repeats(run_dir, data_dir, tmp_p
         offline = _score_file(data_dir, split, scoring.read_submission(sub))
         for key in ("success_rate", "oracle_success_rate", "spl", "ndtw", "sdtw", "cls", "nav_error"):
             assert offline[key] == pytest.approx(met[key], abs=1e-4), key
-    again = evaluate.evaluate_run(run_dir, splits="val_unseen", checkpoint="latest", out_dir=tmp_path / "b",
+    again = run_evaluation.evaluate_run(run_dir, splits="val_unseen", checkpoint="latest", out_dir=tmp_path / "b",
                                   progress=False)
     assert again["val_unseen"] == first["val_unseen"]  # same checkpoint and seed: same metrics
 
 
 def test_evaluate_run_unknown_step(run_dir):
     with pytest.raises(ValueError, match="no checkpoint at step 7"):
-        evaluate.evaluate_run(run_dir, splits="val_unseen", checkpoint=7, progress=False)
+        run_evaluation.evaluate_run(run_dir, splits="val_unseen", checkpoint=7, progress=False)
 
 
 def test_cli_eval(run_dir, tmp_path, capsys):

@@ -61,25 +61,24 @@ def test_the_cli_cache_defaults_to_the_user_cache_and_turns_off_when_empty(monke
 
 
 # ---------------------------------------------------------------------------------------------
-# Layers: a module imports only from its own layer or those below it, and nothing imports in a
-# circle. From the bottom: foundations, the world and its data, the evolving graph and planner,
-# the agent and its rollout, configs and presets, scoring and the learning step with its run
-# folders, split evaluation, pictures, the training loop, the command line.
+# Layers, stated once: a module imports only from its own layer or those below it, never up,
+# and nothing imports in a circle (within a layer either). From the bottom: foundations (errors,
+# files, provenance, device meshes), the world and its data, the evolving graph and planner, the
+# agent and its rollout, configs and presets, evaluation (metrics, scoring, split evaluation),
+# training (the step, run folders, checkpoints, the loop, run-level evaluation), pictures, the
+# command line.
 
 import ast  # noqa: E402
 
 LAYERS = (
-    ("errors", "initializers", "xla_setup", "compiled", "fileio", "provenance"),
+    ("errors", "initializers", "xla_setup", "compiled", "fileio", "provenance", "parallel"),
     ("env",),
     ("planning",),
     ("agent",),
     ("config", "presets"),
-    ("evaluation.metrics", "evaluation.scoring", "evaluation.reference_agents",
-     "training.distributed", "training.parallel", "training.checkpoint", "training.state", "training.runs",
-     "training.tensorboard"),
-    ("evaluation.evaluate",),
+    ("evaluation",),
+    ("training",),
     ("viz",),
-    ("training.train",),
     ("cli", "__main__"),
 )
 PACKAGE = REPO / "egp_jax"

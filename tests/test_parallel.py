@@ -12,9 +12,10 @@ import numpy as np
 import optax
 import pytest
 
-from egp_jax import presets as configs
+from egp_jax import presets
 from egp_jax.env import synth
-from egp_jax.training import parallel, train
+from egp_jax import parallel
+from egp_jax.training import train
 from egp_jax.training import state as state_lib
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -42,7 +43,7 @@ def test_mesh_and_placements():
 
 
 def tiny(data_dir):
-    cfg = configs.get("tiny")
+    cfg = presets.get("tiny")
     return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=str(data_dir)), batch_size=8)
 
 
@@ -60,7 +61,8 @@ def one_step(cfg, dataset, mesh):
 DRIVER = textwrap.dedent("""
     import sys
     import jax, numpy as np, optax
-    from egp_jax.training import parallel, train
+    from egp_jax import parallel
+    from egp_jax.training import train
     from egp_jax.training import state as state_lib
     from tests.test_parallel import one_step, tiny
 

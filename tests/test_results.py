@@ -11,9 +11,11 @@ import time
 import pytest
 
 from egp_jax import config as config_lib
-from egp_jax.training import parallel, runs, train
+from egp_jax import parallel
+from egp_jax.training import runs, train
 from egp_jax.training import state as state_lib
 from experiments import results
+from experiments.results import records, report, runner
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -30,38 +32,38 @@ def _curve(spls, every=100):
     ([0.1, 0.2, 0.3, 0.4], False),
 ])
 def test_converged_means_no_improvement_over_the_last_quarter(spls, expected):
-    assert results.converged(_curve(spls)) is expected
+    assert runner.converged(_curve(spls)) is expected
 
 
 def test_best_evaluation_takes_the_earliest_of_ties_and_respects_the_step_limit():
     curve = _curve([0.2, 0.5, 0.5, 0.7])
-    assert results.best_evaluation(curve)["step"] == 400
-    assert results.best_evaluation(curve, max_step=350)["step"] == 200
-    assert results.best_evaluation(curve, max_step=50) is None
+    assert runner.best_evaluation(curve)["step"] == 400
+    assert runner.best_evaluation(curve, max_step=350)["step"] == 200
+    assert runner.best_evaluation(curve, max_step=50) is None
 
 
 def test_the_selection_metric_picks_the_best_evaluation_and_r4r_selects_by_ndtw():
     curve = [{"step": 100, "eval": {"val_unseen": {"spl": 0.3, "ndtw": 0.5}}},
              {"step": 200, "eval": {"val_unseen": {"spl": 0.2, "ndtw": 0.6}}}]
-    assert results.best_evaluation(curve)["step"] == 100
-    assert results.best_evaluation(curve, metric="ndtw")["step"] == 200
-    assert results.converged(curve) and not results.converged(curve, metric="ndtw")  # best at 200 of 200
+    assert runner.best_evaluation(curve)["step"] == 100
+    assert runner.best_evaluation(curve, metric="ndtw")["step"] == 200
+    assert runner.converged(curve) and not runner.converged(curve, metric="ndtw")  # best at 200 of 200
     later = curve + [{"step": 400, "eval": {"val_unseen": {"spl": 0.1, "ndtw": 0.1}}}]
-    assert results.converged(later, metric="ndtw")
-    assert results.select_metric(results.get_table("r4r_novision")) == "ndtw"
-    assert results.select_metric(results.get_table("main")) == "spl"
+    assert runner.converged(later, metric="ndtw")
+    assert records.select_metric(results.get_table("r4r_novision")) == "ndtw"
+    assert records.select_metric(results.get_table("main")) == "spl"
 
 
 @pytest.mark.parametrize("trained, expected", [(3000, 4600), (4000, 6000), (8800, 9000), (9000, None)])
 def test_budget_grows_in_evaluation_multiples_up_to_the_cap(trained, expected):
-    assert results.next_budget(results.Budget(3000, 9000), trained, eval_every=200) == expected
+    assert runner.next_budget(results.Budget(3000, 9000), trained, eval_every=200) == expected
 
 
 def test_the_plateau_mean_averages_the_last_quarter_and_picks_nothing():
     curve = _curve([0.1, 0.3, 0.5, 0.4, 0.45, 0.42, 0.44, 0.40])  # steps 100..800: the last quarter is 700, 800
-    assert results.last_quarter_mean(curve, "val_unseen", "spl") == pytest.approx(0.42)
-    assert results.last_quarter_mean(curve, "val_unseen", "ndtw") is None  # not evaluated: no number
-    assert results.last_quarter_mean([], "val_unseen", "spl") is None
+    assert runner.last_quarter_mean(curve, "val_unseen", "spl") == pytest.approx(0.42)
+    assert runner.last_quarter_mean(curve, "val_unseen", "ndtw") is None  # not evaluated: no number
+    assert runner.last_quarter_mean([], "val_unseen", "spl") is None
 
 
 def test_training_seconds_add_the_windows_of_a_log():
@@ -71,9 +73,9 @@ def test_training_seconds_add_the_windows_of_a_log():
 
 
 def test_a_difference_needs_twice_the_larger_spread():
-    assert results.difference((0.60, 0.01), (0.50, 0.02), 100, 3).endswith(": difference")
-    assert "no measurable" in results.difference((0.60, 0.06), (0.50, 0.02), 100, 3)
-    assert "one seed" in results.difference((0.60, 0.0), (0.50, 0.0), 100, 1)
+    assert report.difference((0.60, 0.01), (0.50, 0.02), 100, 3).endswith(": difference")
+    assert "no measurable" in report.difference((0.60, 0.06), (0.50, 0.02), 100, 3)
+    assert "one seed" in report.difference((0.60, 0.0), (0.50, 0.0), 100, 1)
 
 
 def test_unknown_tables_and_rows_are_refused_with_the_valid_names(capsys):
@@ -89,16 +91,16 @@ def test_unknown_tables_and_rows_are_refused_with_the_valid_names(capsys):
 def test_fingerprint_ignores_the_schedule_but_not_the_model():
     table = results.get_table("main")
     row = table.row("synth")
-    a = results.row_config(table, row, 0)
-    assert results.fingerprint(a) == results.fingerprint(config_lib.override(a, ["num_iterations=5"]))
-    assert results.fingerprint(a) != results.fingerprint(results.row_config(table, row, 1))
-    assert results.fingerprint(a) != results.fingerprint(config_lib.override(a, ["optim.learning_rate=0.5"]))
+    a = records.row_config(table, row, 0)
+    assert records.fingerprint(a) == records.fingerprint(config_lib.override(a, ["num_iterations=5"]))
+    assert records.fingerprint(a) != records.fingerprint(records.row_config(table, row, 1))
+    assert records.fingerprint(a) != records.fingerprint(config_lib.override(a, ["optim.learning_rate=0.5"]))
 
 
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory) -> pathlib.Path:
     path = tmp_path_factory.mktemp("data") / "synth_small"
-    train.prepare_dataset(results.row_config(results.get_table("tiny"), results.get_table("tiny").row("tiny"), 0,
+    train.prepare_dataset(records.row_config(results.get_table("tiny"), results.get_table("tiny").row("tiny"), 0,
                                              str(path)), progress=False)
     return path
 
@@ -150,7 +152,7 @@ def test_the_timed_step_is_the_training_step(finished, data_dir):
     """The side-by-side step timing loads the run's world as training did (the same splits, so
     the same shapes): it times training's program, and compiles nothing new."""
     table = results.get_table("tiny")
-    cfg = results.row_config(table, table.row("tiny"), 0, str(data_dir))
+    cfg = records.row_config(table, table.row("tiny"), 0, str(data_dir))
     cfg = state_lib.effective_config(cfg, train.prepare_dataset(cfg, progress=False))
     step_fn = state_lib.make_train_step(state_lib.make_agent(cfg), cfg.rollout, cfg.optim, parallel.make_mesh(cfg.devices))
     assert step_fn._cache_size() == 1
@@ -200,7 +202,7 @@ def test_a_record_made_by_an_older_config_is_superseded_not_reported(finished, d
     table = results.get_table("tiny")
     records = results.Records(table, [tmp_path / "docs" / "tiny" / "results.json"])
     old = records.seeds["tiny/seed0"]
-    fresh = old.replace(fingerprint=results.row_fingerprint(table, table.row("tiny"), 0, None), finished="2100-01-01")
+    fresh = old.replace(fingerprint=records.row_fingerprint(table, table.row("tiny"), 0, None), finished="2100-01-01")
     records.put(table.row("tiny"), 0, fresh)
     saved = json.loads((tmp_path / "docs" / "tiny" / "results.json").read_text())
     assert saved["seeds"]["tiny/seed0"]["finished"] == "2100-01-01"
@@ -285,7 +287,7 @@ def test_the_main_tables_fingerprints_are_stable():
     """Recorded rows are found by these hashes: a change here makes every committed row of the
     main table look unfinished (migrate docs/results/main/results.json along with it)."""
     table = results.get_table("main")
-    assert [results.fingerprint(results.row_config(table, table.row(name), 0)) for name in ("synth_local", "synth")] == [
+    assert [records.fingerprint(records.row_config(table, table.row(name), 0)) for name in ("synth_local", "synth")] == [
         "e2e1e6c42ff59c31", "95a2c9154a910fe2"]
 
 
@@ -390,7 +392,7 @@ def test_step_times_pair_every_row_with_the_reference(finished, data_dir):
     tiny = table.row("tiny")
     twin = dataclasses.replace(tiny, name="tiny_twin")
     run_dir = base / "runs" / "tiny" / "tiny" / "seed0"
-    out = results.measure_step_times([(table, tiny, run_dir), (table, twin, run_dir)], str(data_dir),
+    out = runner.measure_step_times([(table, tiny, run_dir), (table, twin, run_dir)], str(data_dir),
                                      reference=table.baseline, steps=2, rounds=2)
     assert out.reference == "tiny" and set(out.rows) == {"tiny", "tiny_twin"}
     assert out.rows["tiny"].ratio == 1.0

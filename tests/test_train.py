@@ -19,14 +19,15 @@ import pytest
 
 from egp_jax import compiled, errors
 from egp_jax import config as config_lib
-from egp_jax import presets as configs
+from egp_jax import presets
 from egp_jax.config import OptimConfig
 from egp_jax.env.dataset import load_vocab
 from egp_jax.env.episodes import load_r2r_entries, split_path
 from egp_jax.env.world import load_world
 from egp_jax.errors import DataError
 from egp_jax.evaluation import scoring
-from egp_jax.training import checkpoint, parallel, runs, train
+from egp_jax import parallel
+from egp_jax.training import checkpoint, runs, train
 from egp_jax.training import state as state_lib
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -35,7 +36,7 @@ EVAL_EPISODES = 6  # the first two paths' instructions (three each), so the scor
 
 
 def tiny_config(data_dir: pathlib.Path, **changes) -> config_lib.Config:
-    cfg = configs.get("tiny")
+    cfg = presets.get("tiny")
     cfg = dataclasses.replace(
         cfg, data=dataclasses.replace(cfg.data, data_dir=str(data_dir), max_eval_episodes=EVAL_EPISODES),
         num_iterations=STEPS, eval_every=4, log_every=2, checkpoint_every=2, max_checkpoints=2, eval_batch_size=8,
@@ -112,13 +113,13 @@ ABLATION_FIELDS = {
 
 @pytest.mark.parametrize("base", ["synth", "r2r"])
 def test_each_ablation_changes_only_what_it_names(base):
-    suffixes = {n[len(base) + 1:] for n in configs.PRESETS if n.startswith(base + "_")}
+    suffixes = {n[len(base) + 1:] for n in presets.PRESETS if n.startswith(base + "_")}
     assert set(ABLATION_FIELDS) <= suffixes, set(ABLATION_FIELDS) - suffixes
     for name, fields in ABLATION_FIELDS.items():
-        changed = set(train.config_differences(configs.get(base), configs.get(f"{base}_{name}"))) - {"name"}
+        changed = set(train.config_differences(presets.get(base), presets.get(f"{base}_{name}"))) - {"name"}
         assert changed == fields, (name, changed)
-    x3 = configs.get(f"{base}_graphdim_x3").agent.planner
-    assert (x3.num_channels, x3.plan_dim) == (1, 3 * configs.get(base).agent.planner.plan_dim)
+    x3 = presets.get(f"{base}_graphdim_x3").agent.planner
+    assert (x3.num_channels, x3.plan_dim) == (1, 3 * presets.get(base).agent.planner.plan_dim)
 
 
 @pytest.mark.parametrize("name, size", [("synth", "default"), ("synth_small", "small"), ("synth_large", "large"),

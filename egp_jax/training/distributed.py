@@ -3,7 +3,7 @@
 One JAX process per host, every one running the same command (`egp train --distributed`, see
 docs/distributed.md). `initialize` calls `jax.distributed.initialize()` before anything touches
 a device; `jax.devices()` then lists the devices of every process, the data-parallel mesh
-(`egp_jax.training.parallel.make_mesh`) spans them, and each process feeds the rows of each
+(`egp_jax.parallel.make_mesh`) spans them, and each process feeds the rows of each
 batch that its own devices hold (`parallel.process_rows`, `parallel.shard_process_batch`).
 
 Process 0 (`is_primary`) alone writes the run folder's files (config, log, TensorBoard events,

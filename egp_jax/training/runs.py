@@ -10,6 +10,7 @@ A run folder holds
 * the orbax checkpoints (`egp_jax.training.checkpoint`: `checkpoints/`, the latest
   `max_checkpoints`; `checkpoints_best/`, the best by the validation `select_metric`, SPL
   unless set), `learning_curves.png`, and `eval/` with submission and metrics files;
+* `tensorboard/`: the same events as TensorBoard scalars (`egp_jax.training.tensorboard`);
 * `metrics.bad.jsonl` (only after a torn write): log lines that were not events, kept aside;
 * `restarted/<time>/` (only after `train --restart`): each earlier run, moved aside whole.
 
@@ -31,7 +32,7 @@ from egp_jax.config import Config
 from egp_jax.env.dataset import Dataset, load_dataset
 from egp_jax.errors import DataError
 from egp_jax.training import checkpoint as checkpoint_lib
-from egp_jax.training import parallel
+from egp_jax import parallel
 from egp_jax.training.state import TrainState, fresh_train_state, make_agent
 
 CONFIG_FILE = "config.json"

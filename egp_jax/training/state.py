@@ -42,7 +42,7 @@ from egp_jax.config import Config, OptimConfig
 from egp_jax.env.dataset import Dataset
 from egp_jax.env.episodes import EpisodeBatch
 from egp_jax.env.world import SimParams
-from egp_jax.training import parallel
+from egp_jax import parallel
 
 Params = Any
 
@@ -187,7 +187,7 @@ def make_train_step(
     """`train_step` jitted, `(train_state, sim_params, batch) -> (train_state, metrics)`.
 
     With a mesh: the state and the world tables replicated, the batch sharded along its
-    leading axis (`egp_jax.training.parallel`), the new state replicated. The jitted function is cached
+    leading axis (`egp_jax.parallel`), the new state replicated. The jitted function is cached
     on its (hashable) arguments, so every run of one model in a process shares one compile.
     """
     return _jitted_train_step(agent, rollout_config, optim, mesh)
@@ -235,7 +235,7 @@ class CompactingTrainStep:
     """
 
     def __init__(self, agent: Agent, rollout_config: RolloutConfig, optim: OptimConfig,
-                 mesh: jax.sharding.Mesh | None = None, *, window: int = 20, min_history: int = 2,
+                 mesh: jax.sharding.Mesh | None = None, *, window: int = 20, min_history: int = 20,
                  ladder: int = 8, max_variants: int = 4, min_saving: float = 0.1):
         self.agent, self.rollout_config, self.optim, self.mesh = agent, rollout_config, optim, mesh
         self.shards = 1 if mesh is None else int(mesh.devices.size)

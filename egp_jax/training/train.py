@@ -44,7 +44,8 @@ from egp_jax.env.episodes import EpisodeSet
 from egp_jax.errors import DataError, RunFolderError
 from egp_jax.evaluation import evaluate
 from egp_jax.training import checkpoint as checkpoint_lib
-from egp_jax.training import distributed, parallel, tensorboard
+from egp_jax import parallel
+from egp_jax.training import distributed, tensorboard
 from egp_jax.training.runs import (
     BAD_LINES_FILE,
     CONFIG_FILE,

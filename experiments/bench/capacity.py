@@ -22,7 +22,7 @@ import pathlib
 import numpy as np
 
 from egp_jax import fileio
-from egp_jax import presets as configs
+from egp_jax import presets
 from egp_jax.planning import graph as graph_lib
 from egp_jax.training import train as train_lib
 
@@ -45,7 +45,7 @@ def greedy_explorer(neighbors: list[set[int]], start: int, decisions: int) -> tu
 
 
 def measure(config_name: str, starts: int, seed: int = 0) -> dict:
-    cfg = configs.get(config_name)
+    cfg = presets.get(config_name)
     sim_params = train_lib.prepare_dataset(cfg, progress=False).sim_params
     nb, nm = np.asarray(sim_params.neighbors), np.asarray(sim_params.neighbor_mask)
     real = np.asarray(sim_params.viewpoint_mask)

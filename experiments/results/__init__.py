@@ -37,65 +37,22 @@ Modules, each importing only those before it:
 * `records`: a row's config and fingerprint, and `Records`, the committed results;
 * `runner`: one seed of one row (train to convergence, evaluate the best checkpoint), the
   jumps-off diagnostic and the step times side by side;
-* `report`: means, spreads, differences, `table.md` and the pictures;
-* `driver`: `run_table`, the whole table; `cli`: the command line.
+* `schema`: the typed records (`SeedRecord`, `StepTimes`, `TableFile`) and their JSON form;
+* `report`: means, spreads, differences, `table.md` and the pictures, section by section;
+* `driver`: `run_table`, the whole table; `overview`: docs/results/README.md and the README's
+  generated block; `diagnostics`: numbers with records of their own; `cli`: the command line.
+
+The package exports the interface below; the rule functions (`runner.converged`,
+`report.difference`, ...) are imported from their modules.
 """
-from experiments.results.tables import (
-    METRICS, SCORE_SPLIT, TABLES, Budget, Row, Table, get_table, prepare_r4r, prepare_real_features,
-)
-from experiments.results.records import (
-    FINGERPRINT_LATER_FIELDS, FINGERPRINT_SKIP, Records, fingerprint, row_config, row_fingerprint, select_metric,
-)
-from experiments.results.runner import (
-    CONVERGED_FRACTION, JUMPS_OFF, best_evaluation, converged, diagnose_jumps_off, evaluate_best, eval_curve,
-    last_quarter_mean, measure_step_times, next_budget, run_reference_seed, run_trained_seed, train_to_convergence,
-)
-from experiments.results.report import difference, format_report, plot_curves, plot_table, summarize, write_report
+from experiments.results.tables import TABLES, Budget, Row, Table, get_table
 from experiments.results.schema import Provenance, SeedRecord, SplitResult, StepTimes, TableFile
+from experiments.results.records import Records
 from experiments.results.driver import run_table
+from experiments.results.overview import write_overview
 from experiments.results.cli import main
 
 __all__ = [
-    "METRICS",
-    "SCORE_SPLIT",
-    "TABLES",
-    "Budget",
-    "Row",
-    "Table",
-    "get_table",
-    "prepare_r4r",
-    "prepare_real_features",
-    "FINGERPRINT_LATER_FIELDS",
-    "FINGERPRINT_SKIP",
-    "Records",
-    "fingerprint",
-    "row_config",
-    "row_fingerprint",
-    "select_metric",
-    "CONVERGED_FRACTION",
-    "JUMPS_OFF",
-    "best_evaluation",
-    "converged",
-    "diagnose_jumps_off",
-    "evaluate_best",
-    "eval_curve",
-    "last_quarter_mean",
-    "measure_step_times",
-    "next_budget",
-    "run_reference_seed",
-    "run_trained_seed",
-    "train_to_convergence",
-    "difference",
-    "format_report",
-    "plot_curves",
-    "plot_table",
-    "summarize",
-    "write_report",
-    "run_table",
-    "main",
-    "Provenance",
-    "SeedRecord",
-    "SplitResult",
-    "StepTimes",
-    "TableFile",
+    "TABLES", "Budget", "Provenance", "Records", "Row", "SeedRecord", "SplitResult", "StepTimes", "Table", "TableFile",
+    "get_table", "main", "run_table", "write_overview",
 ]

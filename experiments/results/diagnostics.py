@@ -23,10 +23,10 @@ from typing import Callable
 
 import numpy as np
 
-from egp_jax import config as config_lib
 from egp_jax import fileio, presets, xla_setup
 from egp_jax.env.dataset import load_dataset
 from egp_jax.evaluation import evaluate
+from egp_jax.training import run_evaluation
 from egp_jax.training import state as state_lib
 from experiments.results.schema import Provenance
 from experiments.results.tables import METRICS, SHARED_DATA
@@ -111,12 +111,12 @@ def teacher() -> list[dict]:
     _prepare_data()
     rows = []
     for data, name, sets in TEACHER_PRESETS:
-        cfg = config_lib.override(presets.get(name), list(sets))
+        cfg = presets.resolve(name, sets)
         dataset = load_dataset(cfg.data, list(SPLITS))
         cfg = state_lib.effective_config(cfg, dataset)
         cap = R4R_MAX_UNSEEN if cfg.data.dataset == "R4R" else None
         for split in SPLITS:
-            summary = evaluate.evaluate_teacher(cfg, dataset, [split], max_episodes=cap if split == "val_unseen" else None,
+            summary = run_evaluation.evaluate_teacher(cfg, dataset, [split], max_episodes=cap if split == "val_unseen" else None,
                                                 progress=False)[split]
             rows.append({"data": data, "agent": name, "policy": cfg.agent.policy.value,
                          "supervision": cfg.rollout.supervision.value, "split": split,

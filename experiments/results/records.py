@@ -8,8 +8,7 @@ import json
 import pathlib
 
 from egp_jax import config as config_lib
-from egp_jax import fileio
-from egp_jax import presets as configs
+from egp_jax import fileio, presets
 from egp_jax.config import Config
 from experiments.results.schema import SCHEMA_VERSION, SeedRecord, StepTimes, TableFile
 from experiments.results.tables import Row, Table
@@ -25,12 +24,8 @@ RECORD_VERSION = SCHEMA_VERSION  # the version `Records` writes (`schema.TableFi
 def row_config(table: Table, row: Row, seed: int, data_dir: str | None = None) -> Config:
     """The config a trained row's seed runs: its preset, the table's and the row's overrides,
     the seed and the data folder."""
-    cfg = configs.get(row.config)
-    sets = [*table.overrides, *row.overrides, f"seed={seed}"]
-    data = data_dir or table.data_dir
-    if data is not None:
-        sets.append(f"data.data_dir={data}")
-    return config_lib.override(cfg, sets)
+    return presets.resolve(row.config, [*table.overrides, *row.overrides], data_dir=data_dir or table.data_dir,
+                           seed=seed)
 
 
 # Config fields a record's fingerprint leaves out: the schedule, the hardware, how the rollout

@@ -12,7 +12,6 @@ import time
 import numpy as np
 
 from egp_jax import compiled, presets, viz
-from egp_jax import config as config_lib
 from egp_jax.agent.networks import PolicyKind
 from egp_jax.config import Config
 from egp_jax.evaluation import evaluate
@@ -198,11 +197,8 @@ def diagnose_jumps_off(table: Table, records: Records, out_dir: pathlib.Path, da
 def run_reference_seed(table: Table, row: Row, seed: int, data_dir: str | None) -> SeedRecord:
     import jax
 
-    data = data_dir or table.data_dir
-    cfg = presets.get(next(r.config for r in table.rows if r.trained))
-    if data is not None:
-        cfg = config_lib.override(cfg, [f"data.data_dir={data}"])
-    cfg = config_lib.override(cfg, [*table.overrides, f"seed={seed}"])
+    cfg = presets.resolve(next(r.config for r in table.rows if r.trained), table.overrides,
+                          data_dir=data_dir or table.data_dir, seed=seed)
     dataset = train.prepare_dataset(cfg, progress=False)
     out = {}
     for split in table.splits:

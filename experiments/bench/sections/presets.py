@@ -3,9 +3,9 @@ own data as `egp train --config NAME` runs it, alternated in one process. Not ji
 """
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
+from egp_jax import config as config_lib
 from egp_jax import presets
 from experiments import steps
 from experiments.bench.harness import compile_timed, repeat
@@ -19,10 +19,9 @@ def preset_step(name: str, data_dir: str | None = None) -> steps.TrainStep:
     """Preset `name` on its own data (or `data_dir`; synth data is generated when missing),
     features and batch size, untrained, on the default device (`steps.build_train_step`): its
     config, world tables, train state, jitted train step and the batch of each training step."""
-    cfg = presets.get(name)
-    if data_dir is not None:
-        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=data_dir))
-    return steps.build_train_step(cfg)
+    # A preset that needs image features is timed on seeded random ones of its feature size.
+    needs = presets.get(name).data.features == config_lib.REQUIRED_FEATURES
+    return steps.build_train_step(presets.resolve(name, ["data.features=synthetic"] if needs else [], data_dir=data_dir))
 
 
 def measure_presets(settings: BenchSettings) -> dict[str, Any]:
