@@ -49,9 +49,11 @@ def test_the_results_overview_and_table_reports_are_what_the_records_give(tmp_pa
 def test_a_findings_paragraph_quotes_only_numbers_its_report_holds(name):
     findings = RECORDS / name / report.FINDINGS_FILE
     assert findings.is_file(), f"{findings}: every reported table has a hand-written findings paragraph"
-    generated = (RECORDS / name / "table.md").read_text() + (RECORDS / "README.md").read_text()
-    for number in re.findall(r"\d+\.\d+", findings.read_text()):
-        assert number in generated, f"{findings}: {number} is in no generated report (copied by hand?)"
+    generated = " ".join(p.read_text() for p in [RECORDS / name / "table.md", RECORDS / "README.md",
+                                                  *sorted((RECORDS / "diagnostics").glob("*.md"))])
+    numbers = set(re.findall(r"(?<![\d.])\d+\.\d+(?![\d])", generated))
+    for number in re.findall(r"(?<![\d.])\d+\.\d+(?![\d])", findings.read_text()):
+        assert number in numbers, f"{findings}: {number} is in no generated report (copied by hand?)"
 
 
 def _v1_seed(row="tiny", seed=0, commit=None) -> dict:

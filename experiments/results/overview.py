@@ -79,24 +79,24 @@ def at_a_glance(record_root: str | pathlib.Path = "docs/results", tables: tuple[
         records, summary = loaded
         rows = summary["rows"]
         base = table.baseline
-        if not rows[base]["seeds"]:
-            continue
         split = table.score_split
         keys = ["success_rate"] + ([] if select_metric(table) == "success_rate" else [select_metric(table)])
-        for row in table.rows:
-            if row.name == base or not row.trained or not rows[row.name]["seeds"]:
+        pairs = [(row, base) for row in table.rows if row.name != base and row.trained]
+        pairs += [(row, row.versus) for row in table.rows if row.versus]  # ablations against what they ablate
+        for row, ref in pairs:
+            if not rows[row.name]["seeds"] or not rows[ref]["seeds"]:
                 continue
-            seeds = f"{len(rows[row.name]['seeds'])} + {len(rows[base]['seeds'])}"
+            seeds = f"{len(rows[row.name]['seeds'])} + {len(rows[ref]['seeds'])}"
             for i, key in enumerate(keys):
-                best_row, best_base = _best(rows, row.name, split), _best(rows, base, split)
-                n = min(len(rows[row.name]["seeds"]), len(rows[base]["seeds"]))
-                delta, _, words = verdict(best_row[key], best_base[key], SCALES[key], n)
-                best = (f"{best_row[key][0] * SCALES[key]:.1f} vs {best_base[key][0] * SCALES[key]:.1f}, "
+                best_row, best_ref = _best(rows, row.name, split), _best(rows, ref, split)
+                n = min(len(rows[row.name]["seeds"]), len(rows[ref]["seeds"]))
+                delta, _, words = verdict(best_row[key], best_ref[key], SCALES[key], n)
+                best = (f"{best_row[key][0] * SCALES[key]:.1f} vs {best_ref[key][0] * SCALES[key]:.1f}, "
                         f"{signed(delta)}: {words}")
-                label = f"{row.label} − `{base}`" if i == 0 else ""
+                label = f"{row.label} − `{ref}`" if i == 0 else ""
                 lines.append(f"| {name if i == 0 else ''} | {label} | {seeds if i == 0 else ''} | {NAMES[key]} | {best} | "
-                             f"{_cell(rows, row.name, base, 'val_seen_pick', key)} | "
-                             f"{_cell(rows, row.name, base, 'last_quarter', key)} |")
+                             f"{_cell(rows, row.name, ref, 'val_seen_pick', key)} | "
+                             f"{_cell(rows, row.name, ref, 'last_quarter', key)} |")
     return "\n".join(lines) + "\n"
 
 

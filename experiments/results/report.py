@@ -244,6 +244,31 @@ def _differences(rep: _Report) -> list[str]:
     return lines + [""]
 
 
+def _ablations(rep: _Report) -> list[str]:
+    """Each ablation row against the row it changes one thing of (`Row.versus`), in the three
+    readings of the score split: the paper's comparison."""
+    pairs = [(r, rep.table.row(r.versus)) for r in rep.table.rows if r.versus and rep.rows[r.name]["seeds"]
+             and rep.rows[r.versus]["seeds"]]
+    if not pairs:
+        return []
+    split = rep.table.score_split
+    lines = [f"## Ablations against the row they change ({split}; a difference only beyond twice the larger seed sd)",
+             ""]
+    for row, ref in pairs:
+        n = rep.num_seeds(row.name, ref.name)
+        a, b = rep.rows[row.name], rep.rows[ref.name]
+        for c, k, s in rep.compared:
+            parts = [f"at convergence: {difference(a['at_convergence'][split][k], b['at_convergence'][split][k], s, n)}"]
+            if "val_seen_pick" in a and "val_seen_pick" in b:
+                parts.append(f"picked on {PICK_SPLIT}: "
+                             f"{difference(a['val_seen_pick']['metrics'][k], b['val_seen_pick']['metrics'][k], s, n)}")
+            if "last_quarter" in a and "last_quarter" in b:
+                parts.append(f"no pick: {difference(a['last_quarter'][k], b['last_quarter'][k], s, n)}")
+            paper = f" (paper: {row.paper} against {ref.paper})" if row.paper and ref.paper and c == "SR" else ""
+            lines.append(f"- {row.label} − `{ref.name}`, {c}{paper}: " + "; ".join(parts))
+    return lines + [""]
+
+
 def _reading_table(rep: _Report, key: str, title: str, intro: str, counts: Callable[[dict], str],
                    count_title: str) -> list[str]:
     """A row per trained row of one reading of the score split (`key` in the summary's rows),
@@ -387,7 +412,7 @@ def _superseded(rep: _Report) -> list[str]:
             + ", ".join(f"`{k}`" for k in old) + "."]
 
 
-SECTIONS = (_header, _at_convergence, _equal_time, _differences, _without_pick, _picked_on_val_seen, _movement,
+SECTIONS = (_header, _at_convergence, _equal_time, _differences, _ablations, _without_pick, _picked_on_val_seen, _movement,
             _jumps_off, _step_times, _provenance, _superseded)
 
 

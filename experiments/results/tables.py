@@ -42,6 +42,7 @@ class Row:
     budget: Budget | None = None
     table: str | None = None  # a row of that table, trained and recorded there, shown here too
     paper: str = ""  # the paper's number for this row, shown beside it
+    versus: str | None = None  # the row this one ablates (one thing changed): judged against it too
 
     @property
     def trained(self) -> bool:
@@ -96,11 +97,11 @@ TABLES: dict[str, Table] = {
             Row("r2r_cpu", "EGP (r2r_cpu)", config="r2r_cpu", budget=Budget(4000, 12000), paper="SR 52 (Table 1)"),
             # The paper's Table 3 planning and supervision rows (its R2R val_unseen SR beside each).
             Row("r2r_cpu_mp0_channels1", "EGP, no message passing, 1 channel", config="r2r_cpu_mp0_channels1",
-                budget=Budget(4000, 12000), paper="SR 42"),
+                budget=Budget(4000, 12000), paper="SR 42", versus="r2r_cpu"),
             Row("r2r_cpu_sup_shortest", "EGP, shortest-path supervision", config="r2r_cpu_sup_shortest",
-                budget=Budget(4000, 12000), paper="SR 46"),
+                budget=Budget(4000, 12000), paper="SR 46", versus="r2r_cpu"),
             Row("r2r_cpu_channels1", "EGP, 2 message-passing steps, 1 channel", config="r2r_cpu_channels1", seeds=2,
-                budget=Budget(4000, 12000), paper="SR 50 (3 steps)"),
+                budget=Budget(4000, 12000), paper="SR 50 (3 steps)", versus="r2r_cpu"),
         ),
         baseline="r2r_cpu_local",
         data_note=("real R2R (`../shared/data`: the 90 Matterport3D graphs, the R2R train / val_seen / val_unseen "
