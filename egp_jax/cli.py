@@ -16,6 +16,8 @@ import sys
 
 from egp_jax import xla_setup
 
+__all__ = ["build_parser", "main"]
+
 
 def _cmd_data_synth(args):
     from egp_jax.env import synth

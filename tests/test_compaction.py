@@ -192,7 +192,7 @@ def test_a_step_that_overflows_its_variant_runs_again_wider(plain_step):
     config, agent, args, expected = plain_step
     step = state_lib.CompactingTrainStep(agent, config, OPTIM, window=1, min_history=1)
     step.record([BATCH, 1, 1])  # as if the last step's episodes had almost all ended by decision 2
-    assert step.choose(BATCH, (2, 2, 1)) == Compaction((BATCH, 1, 1))
+    assert step.choose(BATCH, step.weights(args[1])) == Compaction((BATCH, 1, 1))
     assert_same_step(step(*args), expected)
     assert step.reruns == 1 and step.steps == 1
     assert step.variant_steps == {Compaction((BATCH, 1, 1)): 1, Compaction((BATCH,) * 3): 1}
@@ -235,7 +235,7 @@ DRIVER = textwrap.dedent("""
     # Blocks of 3 episodes (lengths [5 3 2] and [5 1 1]): 2 and 1 running at decision 2, 1 and
     # 1 at decision 4; as if the last step had had as many.
     step.record([3, 2, 1])
-    plan = step.choose(6, (2, 2, 1))
+    plan = step.choose(6, step.weights(args[1]))
     assert plan == Compaction((3, 2, 1), shards=2), plan
     state, metrics = step(*args)
     assert step.reruns == 0 and step.variant_steps == {plan: 1}, (step.reruns, step.variant_steps)

@@ -200,10 +200,10 @@ def test_a_record_made_by_an_older_config_is_superseded_not_reported(finished, d
     assert "Superseded" in (tmp_path / "docs" / "tiny" / "table.md").read_text()
 
     table = results.get_table("tiny")
-    records = results.Records(table, [tmp_path / "docs" / "tiny" / "results.json"])
-    old = records.seeds["tiny/seed0"]
+    store = results.Records(table, [tmp_path / "docs" / "tiny" / "results.json"])
+    old = store.seeds["tiny/seed0"]
     fresh = old.replace(fingerprint=records.row_fingerprint(table, table.row("tiny"), 0, None), finished="2100-01-01")
-    records.put(table.row("tiny"), 0, fresh)
+    store.put(table.row("tiny"), 0, fresh)
     saved = json.loads((tmp_path / "docs" / "tiny" / "results.json").read_text())
     assert saved["seeds"]["tiny/seed0"]["finished"] == "2100-01-01"
     assert [r["fingerprint"] for r in saved["superseded"].values()] == ["made-by-an-old-config"]

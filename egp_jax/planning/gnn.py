@@ -238,43 +238,10 @@ def _stacked_kernels(pairs: list[tuple[jax.Array, jax.Array]], d: int) -> jax.Ar
 def _typed_pair(weight: jax.Array, inputs: list[jax.Array], kernel: jax.Array, dtype) -> tuple[jax.Array, jax.Array]:
     """Both ends' pre-activations [E, d] of typed edges from one product: (one_hot(type) ⊗
     [inputs]) @ K computes only each edge's own type (its `weight` row is one-hot)."""
-    d = kernel.shape[-1] // 2
+    num_edges, d = weight.shape[0], kernel.shape[-1] // 2
     x = jnp.concatenate(inputs, axis=-1).astype(dtype)  # [E, P Din]
-    if _TYPED_VJP:
-        y = _typed_product(weight.astype(dtype), x, kernel)
-    else:
-        y = _expand_types(weight.astype(dtype), x) @ kernel
+    y = (weight[:, :, None].astype(dtype) * x[:, None, :]).reshape(num_edges, -1) @ kernel
     return y[:, :d], y[:, d:]
-
-
-import os as _os  # noqa: E402  (A/B switch, temporary)
-_TYPED_VJP = _os.environ.get("EGP_TYPED_VJP") == "1"
-
-
-def _expand_types(weight: jax.Array, x: jax.Array) -> jax.Array:
-    """one_hot(type) ⊗ x: [E, F] and [E, P Din] -> [E, F P Din]."""
-    return (weight[:, :, None] * x[:, None, :]).reshape(weight.shape[0], -1)
-
-
-@jax.custom_vjp
-def _typed_product(weight: jax.Array, x: jax.Array, kernel: jax.Array) -> jax.Array:
-    """`_expand_types(weight, x) @ kernel`, differentiated keeping its inputs rather than the
-    expanded product (F times the size of x), which the backward pass recomputes."""
-    return _expand_types(weight, x) @ kernel
-
-
-def _typed_product_fwd(weight, x, kernel):
-    return _typed_product(weight, x, kernel), (weight, x, kernel)
-
-
-def _typed_product_bwd(residuals, grad):
-    weight, x, kernel = residuals
-    d_expanded = (grad @ kernel.T).reshape(*weight.shape, x.shape[-1])  # [E, F, P Din]
-    return (jnp.einsum("efp,ep->ef", d_expanded, x), jnp.einsum("ef,efp->ep", weight, d_expanded),
-            _expand_types(weight, x).T @ grad)
-
-
-_typed_product.defvjp(_typed_product_fwd, _typed_product_bwd)
 
 
 def _project(x: jax.Array, kernel: jax.Array, dtype) -> jax.Array:

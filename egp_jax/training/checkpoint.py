@@ -40,6 +40,11 @@ import orbax.checkpoint as ocp
 from egp_jax import fileio
 from egp_jax.training import distributed
 
+__all__ = [
+    "BEST_DIR", "INTEGRITY_FILE", "LATEST_DIR", "abstract_target", "checkpoint_steps", "CheckpointStore",
+    "CheckpointWarning", "has_checkpoints", "Restored", "RunCheckpoints", "verify", "write_integrity",
+]
+
 INTEGRITY_FILE = "egp_integrity.json"
 LATEST_DIR = "checkpoints"
 BEST_DIR = "checkpoints_best"

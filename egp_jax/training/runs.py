@@ -35,6 +35,12 @@ from egp_jax.training import checkpoint as checkpoint_lib
 from egp_jax import parallel
 from egp_jax.training.state import TrainState, fresh_train_state, make_agent
 
+__all__ = [
+    "BAD_LINES_FILE", "CONFIG_FILE", "CURVES_FILE", "METRICS_FILE", "RESTARTED_DIR", "eval_key", "load_run",
+    "LoadedRun", "MetricsLogWarning", "read_events", "read_run_config", "run_files", "scan_events",
+    "training_seconds",
+]
+
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
 CURVES_FILE = "learning_curves.png"

@@ -219,10 +219,12 @@ class CompactingTrainStep:
     batch (one block per device of `mesh`, so that compaction never moves an episode between
     devices). The variant is chosen on the host from the running episodes of the last `window`
     steps (every step's program reports them, exactly): each group gets the most any of those
-    steps had, rounded up to a ladder of `ladder` sizes per block, and a variant is compiled
-    only while fewer than `max_variants` are and it scans `min_saving` fewer decisions than the
-    narrowest compiled one that covers the same counts (else that one runs). The first
-    `min_history` steps run the uncompacted variant (every group holds the whole batch).
+    steps had, rounded up to a ladder of `ladder` sizes per block. A variant costs a compile of
+    the whole step (minutes on a 2-core CPU, the savings of hundreds of steps), so one is
+    compiled only while fewer than `max_variants` are, and only where it scans at least
+    `min_saving` fewer node slots (`weights`) than the cheapest compiled variant that covers the
+    same counts; otherwise that one runs. The first `min_history` steps run the uncompacted
+    variant (every group holds the whole batch).
 
     A step whose running episodes exceed its variant's rows (its program flags it) runs again
     from the same state, batch and key with the narrowest compiled variant that must fit (the
@@ -235,8 +237,8 @@ class CompactingTrainStep:
     """
 
     def __init__(self, agent: Agent, rollout_config: RolloutConfig, optim: OptimConfig,
-                 mesh: jax.sharding.Mesh | None = None, *, window: int = 20, min_history: int = 20,
-                 ladder: int = 8, max_variants: int = 4, min_saving: float = 0.1):
+                 mesh: jax.sharding.Mesh | None = None, *, window: int = 50, min_history: int = 50,
+                 ladder: int = 8, max_variants: int = 4, min_saving: float = 0.2):
         self.agent, self.rollout_config, self.optim, self.mesh = agent, rollout_config, optim, mesh
         self.shards = 1 if mesh is None else int(mesh.devices.size)
         self.window, self.min_history, self.ladder = window, min_history, ladder
@@ -261,8 +263,8 @@ class CompactingTrainStep:
                 self._plain = make_train_step(self.agent, self.rollout_config, self.optim, self.mesh)
             return self._plain(train_state, sim_params, batch)
         batch_size = int(batch.scan.shape[0])
-        lengths = tuple(end - first for first, end, _, _ in self.rollout_config.decision_chunks(sim_params.max_degree))
-        plan = self.choose(batch_size, lengths)
+        weights = self.weights(sim_params)
+        plan = self.choose(batch_size, weights)
         args = (train_state, sim_params, batch)
         while True:
             new_state, metrics, report = self._program(plan, args)(*args)
@@ -272,7 +274,7 @@ class CompactingTrainStep:
             if not overflow:
                 break
             self.reruns += 1
-            plan = self._covering(batch_size, self._must_fit(plan, running), lengths)
+            plan = self._covering(batch_size, self._must_fit(plan, running), weights)
         self.record(running)
         self.steps += 1
         self._window_active += float(metrics.decisions_per_episode) * batch_size
@@ -284,8 +286,15 @@ class CompactingTrainStep:
         """The uncompacted variant: every group holds the whole batch."""
         return Compaction((batch_size // self.shards,) * groups, self.shards)
 
-    def _cost(self, plan: Compaction, lengths: tuple[int, ...]) -> int:
-        return sum(r * n for r, n in zip(plan.rows, lengths))
+    def weights(self, sim_params: SimParams) -> tuple[int, ...]:
+        """The node slots one row scans in each decision group (decisions times the graph's
+        slots): what a variant is costed by, since the planner, the known routes and the
+        supervision grow with the slots (a row of the last group costs the most)."""
+        return tuple((end - first) * nodes for first, end, nodes, _ in
+                     self.rollout_config.decision_chunks(sim_params.max_degree))
+
+    def _cost(self, plan: Compaction, weights: tuple[int, ...]) -> int:
+        return sum(r * w for r, w in zip(plan.rows, weights))
 
     def rung(self, count: int, block: int) -> int:
         """`count` rows rounded up to the ladder of sizes per block: `block * k / ladder` rows,
@@ -297,18 +306,18 @@ class CompactingTrainStep:
         variants are chosen from."""
         self.history.append(np.asarray(running))
 
-    def choose(self, batch_size: int, lengths: tuple[int, ...]) -> Compaction:
+    def choose(self, batch_size: int, weights: tuple[int, ...]) -> Compaction:
         """The variant of the next step for a batch of `batch_size` and decision groups of
-        `lengths` decisions (see the class docstring)."""
+        `weights` (`weights`; see the class docstring)."""
         if len(self.history) < self.min_history:
-            return self.full(batch_size, len(lengths))
+            return self.full(batch_size, len(weights))
         block = batch_size // self.shards
         need = np.max(np.stack(list(self.history)), axis=0)
         wanted = Compaction(tuple([block] + [self.rung(int(c), block) for c in need[1:]]), self.shards)
-        covering = self._covering(batch_size, wanted.rows, lengths)
+        covering = self._covering(batch_size, wanted.rows, weights)
         if wanted in self.programs or len(self.programs) >= self.max_variants:
             return covering
-        saves = self._cost(wanted, lengths) <= (1.0 - self.min_saving) * self._cost(covering, lengths)
+        saves = self._cost(wanted, weights) <= (1.0 - self.min_saving) * self._cost(covering, weights)
         return wanted if saves else covering
 
     def _must_fit(self, plan: Compaction, running: np.ndarray) -> tuple[int, ...]:
@@ -317,11 +326,11 @@ class CompactingTrainStep:
         over = next(g for g, (c, r) in enumerate(zip(running, plan.rows)) if c > r)
         return tuple(int(max(r, running[g] if g < over else running[over])) for g, r in enumerate(plan.rows))
 
-    def _covering(self, batch_size: int, rows: tuple[int, ...], lengths: tuple[int, ...]) -> Compaction:
-        """The compiled variant scanning the fewest decisions whose every group holds at least
-        `rows` (the uncompacted one where none is compiled)."""
+    def _covering(self, batch_size: int, rows: tuple[int, ...], weights: tuple[int, ...]) -> Compaction:
+        """The cheapest compiled variant whose every group holds at least `rows` (the
+        uncompacted one where none is compiled)."""
         fits = [c for c in self.programs if all(a >= b for a, b in zip(c.rows, rows))]
-        return min(fits, key=lambda c: self._cost(c, lengths)) if fits else self.full(batch_size, len(rows))
+        return min(fits, key=lambda c: self._cost(c, weights)) if fits else self.full(batch_size, len(rows))
 
     def _program(self, plan: Compaction, args: tuple):
         if plan not in self.programs:
