@@ -21,8 +21,10 @@ setup: .venv/.stamp
 # The suite runs in TEST_WORKERS processes (pytest-xdist), one test file per process at a time,
 # so that a file's module fixtures compile once, the heaviest files first (the order set in
 # tests/conftest.py; `--no-loadscope-reorder` keeps xdist from reordering by test count).
-# `make test` leaves out the checks marked slow (the benchmark harness end to end, its
-# profilers); `make test-all` runs every test.
+# `make test` leaves out the checks marked slow (the benchmark harness end to end and its
+# profilers, two of the four kill points of the fault injection and the killed results table,
+# the batch compaction's equalities (off by default), a distributed kill-and-resume); `make
+# test-all` runs every test. `make test` is sized to finish within 10 minutes on a 2-core host.
 TEST_WORKERS ?= 2
 PYTEST := $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 test: setup

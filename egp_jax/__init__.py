@@ -13,7 +13,7 @@ step and loop, run folders, checkpoints). Importing the package sets nothing glo
 project's own entry points configure XLA (`egp_jax.xla_setup`).
 """
 from egp_jax.agent.networks import Agent, AgentConfig, PolicyKind
-from egp_jax.agent.rollout import Mode, RolloutConfig, RolloutOutput, imitation_loss, rollout, rollout_stream
+from egp_jax.agent.rollout import ExecutionConfig, Mode, RolloutConfig, RolloutOutput, imitation_loss, rollout, rollout_stream
 from egp_jax.agent.supervision import Supervision
 from egp_jax.config import Config, DataConfig, OptimConfig
 from egp_jax.planning import graph
@@ -29,7 +29,7 @@ from egp_jax.planning.planner import (
 )
 
 __all__ = [
-    "Agent", "AgentConfig", "Config", "DataConfig", "EGPPlanner", "EdgeType", "Mode", "OptimConfig", "PlannerConfig",
+    "Agent", "AgentConfig", "Config", "DataConfig", "EGPPlanner", "EdgeType", "ExecutionConfig", "Mode", "OptimConfig", "PlannerConfig",
     "PlannerGraph", "PlannerOutput", "PolicyKind", "PoolNorm", "ProxyGraph", "RolloutConfig", "RolloutOutput",
     "Supervision", "assignment", "capacity_at", "default_capacity", "graph", "imitation_loss", "pool", "rollout",
     "rollout_stream",

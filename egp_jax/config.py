@@ -22,7 +22,7 @@ import numpy as np
 from flax import linen as nn
 
 from egp_jax.agent.networks import AgentConfig, PolicyKind
-from egp_jax.agent.rollout import RolloutConfig
+from egp_jax.agent.rollout_config import ExecutionConfig, RolloutConfig
 from egp_jax.agent.supervision import Supervision
 from egp_jax.env.dataset import DataConfig
 from egp_jax.errors import ConfigError
@@ -38,6 +38,25 @@ SELECT_METRICS = {"spl": "SPL", "ndtw": "nDTW", "sdtw": "SDTW", "cls": "CLS", "s
 # `data.features` of a preset meant for image features until the user names them: training and
 # evaluation refuse it (`validate`), so that no run trains on random features unawares.
 REQUIRED_FEATURES = "required"
+
+# The fields that change how a run is scheduled, placed and computed, never what it computes:
+# the schedule, the hardware and the rollout's `execution` (each setting gives the same outputs
+# and gradients, tested). A resumed run may change them (`training.train`), and a result
+# record's fingerprint leaves them out (`experiments.results.records`); a new execution setting
+# belongs in `ExecutionConfig`, and both rules then follow. A dotted name covers its subfields.
+RUN_SETTINGS = (
+    "num_iterations", "eval_every", "log_every", "checkpoint_every", "max_checkpoints", "devices",
+    "eval_batch_size", "data.max_eval_episodes", "data.eval_splits", "rollout.execution",
+)
+# Fields that moved, by their old dotted names: config.json files written before the move load,
+# and `--set` accepts the old names.
+MOVED_FIELDS = {f"rollout.{name}": f"rollout.execution.{name}"
+                for name in ("early_exit", "remat_decisions", "capacity_chunks", "compaction")}
+
+
+def covers(fields: tuple[str, ...], path: str) -> bool:
+    """Whether dotted `path` is one of `fields` or a subfield of one."""
+    return any(path == f or path.startswith(f + ".") for f in fields)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -211,8 +230,32 @@ def _decode(tp: Any, value: Any, where: str) -> Any:
     return value
 
 
+def _moved(data: dict) -> dict:
+    """`data` with the fields of `MOVED_FIELDS` at their new places (a copy where any moved)."""
+    out = data
+    for old, new in MOVED_FIELDS.items():
+        *old_parents, old_key = old.split(".")
+        node = out
+        for k in old_parents:
+            node = node.get(k) if isinstance(node, dict) else None
+        if not isinstance(node, dict) or old_key not in node:
+            continue
+        if out is data:
+            out = json.loads(json.dumps(data))
+            node = out
+            for k in old_parents:
+                node = node[k]
+        value = node.pop(old_key)
+        *new_parents, new_key = new.split(".")
+        target = out
+        for k in new_parents:
+            target = target.setdefault(k, {})
+        target.setdefault(new_key, value)
+    return out
+
+
 def from_dict(data: dict) -> Config:
-    return _decode(Config, data, "config")
+    return _decode(Config, _moved(data) if isinstance(data, dict) else data, "config")
 
 
 def from_json(text: str) -> Config:
@@ -265,6 +308,7 @@ def override(config: Config, assignments: list[str]) -> Config:
         if "=" not in item:
             raise ConfigError(f"override {item!r} must look like field.path=value")
         path, raw = item.split("=", 1)
+        path = MOVED_FIELDS.get(path, path)
         node = data
         keys = path.split(".")
         for k in keys[:-1]:
@@ -299,7 +343,7 @@ _AT_LEAST: tuple[tuple[str, float], ...] = (
     ("agent.vocab_size", 1), ("agent.embed_dim", 1), ("agent.hidden_dim", 1), ("agent.visual_dim", 1),
     ("agent.node_dim", 1), ("agent.edge_dim", 1), ("agent.dropout_rate", 0),
     ("rollout.max_decisions", 1), ("rollout.top_k", 1), ("rollout.max_nodes", 2), ("rollout.max_edges", 1),
-    ("rollout.max_route_hops", 1), ("rollout.max_route_updates", 0), ("rollout.capacity_chunks", 1),
+    ("rollout.max_route_hops", 1), ("rollout.max_route_updates", 0), ("rollout.execution.capacity_chunks", 1),
     ("rollout.max_jump_hops", 1), ("rollout.ranker_loss", 0),
 )
 
@@ -341,7 +385,7 @@ def validate(config: Config) -> Config:
 
 
 __all__ = [
-    "ACTIVATIONS", "REQUIRED_FEATURES", "SELECT_METRICS", "AgentConfig", "Config", "ConfigError", "DataConfig",
-    "OptimConfig", "PlannerConfig", "PolicyKind",
-    "PoolNorm", "RolloutConfig", "Supervision", "flatten", "from_dict", "from_json", "override", "to_dict", "to_json", "validate",
+    "ACTIVATIONS", "MOVED_FIELDS", "REQUIRED_FEATURES", "RUN_SETTINGS", "SELECT_METRICS", "AgentConfig", "Config",
+    "ConfigError", "DataConfig", "ExecutionConfig", "OptimConfig", "PlannerConfig", "PolicyKind",
+    "PoolNorm", "RolloutConfig", "Supervision", "covers", "flatten", "from_dict", "from_json", "override", "to_dict", "to_json", "validate",
 ]

@@ -28,7 +28,7 @@ from typing import Sequence
 from egp_jax import config as config_lib
 
 from egp_jax.agent.networks import AgentConfig, PolicyKind
-from egp_jax.agent.rollout import RolloutConfig
+from egp_jax.agent.rollout_config import ExecutionConfig, RolloutConfig
 from egp_jax.agent.supervision import Supervision
 from egp_jax.config import REQUIRED_FEATURES, Config, DataConfig, OptimConfig
 from egp_jax.planning.planner import PlannerConfig, PoolNorm
@@ -79,7 +79,7 @@ SYNTH = Config(
     data=DataConfig(data_dir="data/synth", features="auto"),
     agent=SYNTH_AGENT,
     # Decisions in 3 groups of growing graph capacity: 1.3x per step for 2.6x the compile.
-    rollout=RolloutConfig(max_decisions=10, top_k=16, capacity_chunks=3),
+    rollout=RolloutConfig(max_decisions=10, top_k=16, execution=ExecutionConfig(capacity_chunks=3)),
     optim=OptimConfig(learning_rate=1e-3, grad_clip_norm=1.0),
     batch_size=16,
     eval_batch_size=128,

@@ -1,0 +1,3 @@
+"""The project's experiments: the benchmark (`bench`) and the results tables (`results`)."""
+
+__all__ = ["bench", "compose_planner", "results", "steps"]

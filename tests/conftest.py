@@ -76,16 +76,19 @@ def shared_data() -> pathlib.Path:
 # The suite runs in two xdist workers, one test file at a time each (`--dist loadfile`, see the
 # Makefile). A few files hold most of its time (each traces and compiles whole rollouts), so
 # they are handed out first and the many short files fill in after them: both workers then
-# finish together. Measured with `pytest --durations=0` (2026-12-17, 2-core Xeon, cold XLA
-# cache; seconds per file): only the order depends on this list, never what runs.
+# finish together. Measured with `pytest --durations=0` (2026-12-22, 2-core AMD EPYC, cold XLA
+# cache; seconds per file, `make test`'s selection): only the order depends on this list, never
+# what runs.
 HEAVIEST_FIRST = (
-    "test_rollout_drivers.py",  # ~210 s
-    "test_results.py",  # ~130 s
-    "test_rollout.py",  # ~160 s
-    "test_train.py",  # ~120 s
+    "test_faults.py",  # ~150 s (real kills of `egp train` subprocesses, each resumed)
+    "test_results.py",  # ~100 s
+    "test_distributed.py",  # ~95 s (two processes)
+    "test_rollout_drivers.py",  # ~95 s
+    "test_train.py",  # ~80 s
     "test_evaluate.py",  # ~80 s
-    "test_parallel.py",  # ~70 s
-    "test_bench.py",  # ~55 s
+    "test_rollout.py",  # ~65 s
+    "test_parallel.py",  # ~45 s
+    "test_bench.py",  # ~35 s
 )
 
 

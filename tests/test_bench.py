@@ -16,7 +16,7 @@ import pytest
 from egp_jax import provenance
 from egp_jax.agent import rollout as rollout_lib
 from egp_jax.agent.networks import Agent, AgentConfig, PolicyKind
-from egp_jax.agent.rollout import Mode, RolloutConfig
+from egp_jax.agent.rollout import ExecutionConfig, Mode, RolloutConfig
 from egp_jax.agent.supervision import Supervision
 from egp_jax.env.episodes import build_episodes
 from egp_jax.env.tokenizer import Vocabulary
@@ -64,8 +64,8 @@ CASES = {
     # groups (sampled rollouts only), a jump bound no route reaches (route_hops = 7), the
     # top-K ranker's loss off (its records are what the host loop leaves out)
     "shortest_topk3_overflow": RolloutConfig(max_decisions=6, top_k=3, max_route_updates=1, max_nodes=9, max_edges=12,
-                                             supervision=Supervision.SHORTEST, ranker_loss=0.0, capacity_chunks=2,
-                                             max_jump_hops=7),
+                                             supervision=Supervision.SHORTEST, ranker_loss=0.0, max_jump_hops=7,
+                                             execution=ExecutionConfig(capacity_chunks=2)),
 }
 
 
@@ -151,7 +151,7 @@ def test_real_work_counts_running_episodes_real_nodes_in_the_scanned_slots():
 
     from egp_jax.agent.rollout import RolloutConfig
 
-    config = RolloutConfig(max_decisions=4, top_k=16, capacity_chunks=2)
+    config = RolloutConfig(max_decisions=4, top_k=16).executed(capacity_chunks=2)
     chunks = config.decision_chunks(4)
     (_, _, first_slots, _), (_, _, last_slots, _) = chunks
     full = config.capacity(4)[0]

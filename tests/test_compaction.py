@@ -29,7 +29,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 # An HLO collective that moves data between devices (an all-reduce only combines values).
 MOVES = r"\b(?:all-gather|all-to-all|collective-permute|reduce-scatter)(?:-start)?\("
 # Three decision groups ([0, 2), [2, 4), [4, 5)): two boundaries where rows can shrink.
-GROUPED = dataclasses.replace(CONFIG, capacity_chunks=3)
+GROUPED = CONFIG.executed(capacity_chunks=3)
 # Initialisations and rollout keys (found by trying seeds) under which the sampled episodes end
 # in every group, so that each boundary leaves episodes out; EGP's jumps walk multi-hop routes.
 CASES = {
@@ -74,6 +74,11 @@ def assert_same_gradients(grads, grads_ref):
                                    err_msg=jax.tree_util.keystr(path))
 
 
+# Compaction is off by default (docs/notes/perf_compaction.md): `make test` checks its plans, its
+# config field and the collective counter; its equalities (both agents' rollouts, the compacting
+# train step with its re-runs, the data-parallel blocks) compile whole training programs and run
+# in `make test-all` (about six minutes of a 2-core host).
+@pytest.mark.slow
 @pytest.mark.parametrize("policy", [PolicyKind.EGP, PolicyKind.LOCAL], ids=["egp", "local"])
 def test_compacted_rollout_gives_the_outputs_loss_and_gradient_of_the_full_one(policy):
     case = CASES[policy]
@@ -124,10 +129,10 @@ def test_compaction_plans_are_checked():
 
 def test_config_without_the_compaction_field_loads_with_it_off():
     data = config_lib.to_dict(presets.get("synth"))
-    del data["rollout"]["compaction"]
-    assert config_lib.from_dict(data).rollout.compaction is False
+    del data["rollout"]["execution"]["compaction"]
+    assert config_lib.from_dict(data).rollout.execution.compaction is False
     old = (REPO / "tests" / "fixtures" / "run_a93d58b" / "config.json").read_text()
-    assert "compaction" not in old and config_lib.from_json(old).rollout.compaction is False
+    assert "compaction" not in old and config_lib.from_json(old).rollout.execution.compaction is False
 
 
 # --- The train step (`CompactingTrainStep`) --------------------------------------------------------
@@ -137,7 +142,7 @@ OPTIM = OptimConfig(learning_rate=1e-3, grad_clip_norm=1.0)
 
 def step_case(policy, mesh=None):
     """The EGP / local agent's grouped train step on the grid world: (config, agent, args)."""
-    config = dataclasses.replace(GROUPED, compaction=True)
+    config = GROUPED.executed(compaction=True)
     _, sim_params, agent, _, batch = make_case(policy, config)
     case = CASES[policy]
     state = state_lib.init_train_state(agent, config, OPTIM, sim_params, jax.tree.map(lambda x: x[0], batch),
@@ -185,6 +190,7 @@ def plain_step():
     return config, agent, args, jax.device_get(state_lib.make_train_step(agent, config, OPTIM)(*args))
 
 
+@pytest.mark.slow
 def test_a_step_that_overflows_its_variant_runs_again_wider(plain_step):
     """A variant chosen from a history of shorter episodes overflows on this batch: the step
     runs again, wider, and returns what the uncompacted step returns; the next step, chosen
@@ -208,13 +214,14 @@ def test_a_step_that_overflows_its_variant_runs_again_wider(plain_step):
     assert step.log_fields()["running_decisions"] is None  # a window: nothing since
 
 
+@pytest.mark.slow
 def test_without_compaction_the_step_is_make_train_steps(plain_step):
     config, agent, args, expected = plain_step
-    off = dataclasses.replace(config, compaction=False)
+    off = config.executed(compaction=False)
     step = state_lib.make_compacting_train_step(agent, off, OPTIM)
     assert not step.enabled(args[1])
     assert step.log_fields() == {}
-    grouped_once = state_lib.CompactingTrainStep(agent, dataclasses.replace(CONFIG, compaction=True), OPTIM)
+    grouped_once = state_lib.CompactingTrainStep(agent, CONFIG.executed(compaction=True), OPTIM)
     assert not grouped_once.enabled(args[1])  # one decision group: nothing to compact
 
 
@@ -249,6 +256,7 @@ DRIVER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_data_parallel_compaction_keeps_each_devices_episodes(tmp_path):
     """On 2 devices the batch compacts block by block (one per device): no collective moves
     episodes between them, and the step is the one-device uncompacted step."""

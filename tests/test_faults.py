@@ -100,15 +100,17 @@ def reference(data_dir, tmp_path_factory) -> pathlib.Path:
 
 
 # (name, the faults of the killed attempts in order, each followed by a `--resume`)
+# `make test` kills inside a best save and, in one run, inside a latest save and then while the
+# resume cuts the log back; the other two points run in `make test-all` (about 50 s each).
 KILLS = [
-    ("while config.json is written", ["write:config.json"]),
-    ("inside a latest save", ["save:checkpoints:2"]),
+    pytest.param("while config.json is written", ["write:config.json"], marks=pytest.mark.slow),
+    pytest.param("inside a latest save", ["save:checkpoints:2"], marks=pytest.mark.slow),
     ("inside a best save", ["save:checkpoints_best:1"]),
     ("while the log is cut back on a resume", ["save:checkpoints:3", "write:metrics.jsonl"]),
 ]
 
 
-@pytest.mark.parametrize("name, faults", KILLS, ids=[k[0] for k in KILLS])
+@pytest.mark.parametrize("name, faults", KILLS, ids=[(k.values if hasattr(k, "values") else k)[0] for k in KILLS])
 def test_a_training_killed_at_a_write_point_resumes_to_the_uninterrupted_run(name, faults, data_dir, reference,
                                                                              tmp_path):
     run_dir = tmp_path / "run"
@@ -139,6 +141,7 @@ def test_the_old_best_stays_intact_until_the_new_best_is_whole(data_dir, tmp_pat
     assert checkpoint.verify(run_dir / checkpoint.BEST_DIR / str(steps[1]))[0] is not None
 
 
+@pytest.mark.slow  # a results table trained three times in subprocesses (~75 s): `make test-all`
 def test_a_table_killed_while_writing_its_records_finishes_with_the_same_records(data_dir, tmp_path):
     def table(out: pathlib.Path, fault: str | None = None) -> subprocess.CompletedProcess:
         argv = [sys.executable, "-m", "experiments.results", "tiny", "--data", str(data_dir), "--out",

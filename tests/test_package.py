@@ -166,3 +166,41 @@ def test_no_module_uses_another_modules_private_names():
                     and node.attr.startswith("_") and not node.attr.startswith("__")):
                 offences.append(f"{path.relative_to(REPO)}:{node.lineno}: {node.value.id}.{node.attr}")
     assert not offences, "\n".join(offences)
+
+
+# ---------------------------------------------------------------------------------------------
+# Curated names: every module of the package and the experiments states its public names
+# (`__all__`), each of them defined there, and a shared type alias is defined once.
+
+MODULES = sorted(p for p in [*PACKAGE.rglob("*.py"), *(REPO / "experiments").rglob("*.py")] if p.name != "__main__.py")
+
+
+@pytest.mark.parametrize("path", MODULES, ids=lambda p: p.relative_to(REPO).as_posix())
+def test_every_module_states_its_public_names(path):
+    tree = ast.parse(path.read_text())
+    stated = [n for n in tree.body if isinstance(n, ast.Assign) and any(
+        isinstance(t, ast.Name) and t.id == "__all__" for t in n.targets)]
+    assert stated, f"{path.relative_to(REPO)} defines no __all__"
+    names = ast.literal_eval(stated[-1].value)
+    assert len(set(names)) == len(names), f"{path.relative_to(REPO)}: __all__ names one twice"
+    bound = set()
+    for node in tree.body:
+        if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
+            bound.add(node.name)
+        elif isinstance(node, ast.Assign):
+            bound.update(t.id for t in node.targets if isinstance(t, ast.Name))
+        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            bound.add(node.target.id)
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            bound.update((a.asname or a.name).split(".")[0] for a in node.names)
+    if path.name == "__init__.py":  # a package may also state its submodules
+        bound.update(q.stem if q.is_file() else q.name for q in path.parent.iterdir())
+    missing = sorted(set(names) - bound)
+    assert not missing, f"{path.relative_to(REPO)}: __all__ names what it does not define: {missing}"
+
+
+def test_the_parameter_tree_type_is_defined_once():
+    defining = [p.relative_to(REPO).as_posix() for p in MODULES
+                if any(isinstance(n, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "Params" for t in n.targets)
+                       for n in ast.parse(p.read_text()).body)]
+    assert defining == ["egp_jax/agent/networks.py"], defining

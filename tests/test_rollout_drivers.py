@@ -32,7 +32,7 @@ def test_early_exit_gives_the_same_rollout_as_scanning_every_slot(policy, max_ro
     run = lambda cfg: jax.device_get(jax.jit(  # noqa: E731
         lambda p, b: rollout_lib.rollout(agent, p, cfg, sim_params, b, jax.random.key(0), Mode.ARGMAX)
     )(params, batch))
-    fast, full = run(config), run(dataclasses.replace(config, early_exit=False))
+    fast, full = run(config), run(config.executed(early_exit=False))
     lengths = full.active.sum(1)
     assert lengths.min() < lengths.max() < CONFIG.max_decisions + 1
     assert policy is PolicyKind.LOCAL or (full.route_hops > 2).any()
@@ -65,11 +65,11 @@ def test_batch_route_updates_give_the_scanned_rollout_and_its_gradient():
 
     # Two groups (one boundary where the graph's slots grow) test what training's three do; each
     # group is another traced and compiled copy of the decision, so three cost a third more.
-    chunked_config = dataclasses.replace(config, capacity_chunks=2, remat_decisions=True)
-    assert chunked_config.early_exit and chunked_config.num_route_updates > 0  # the batched route updates
+    chunked_config = config.executed(capacity_chunks=2, remat_decisions=True)
+    assert chunked_config.execution.early_exit and chunked_config.num_route_updates > 0  # the batched route updates
     assert len({c[2] for c in chunked_config.decision_chunks(sim_params.max_degree)}) == 2
     (loss, chunked), grads = run(chunked_config)
-    (loss_ref, full), grads_ref = run(dataclasses.replace(config, early_exit=False, remat_decisions=True))
+    (loss_ref, full), grads_ref = run(config.executed(early_exit=False, remat_decisions=True))
     hops = np.where(full.active, full.route_hops, 0)
     assert (hops > 2).any(), "no jump with several intermediate hops: one round would do"
     # Different programs (fewer padded slots, another loop structure) round differently in the

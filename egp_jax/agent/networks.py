@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-from typing import Callable
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +29,15 @@ from egp_jax.env.simulator import ANGLE_FEATURE_SIZE
 from egp_jax.initializers import TORCH_RNN_INIT
 from egp_jax.planning.masking import LARGE_NEGATIVE, masked_softmax
 from egp_jax.planning.planner import EGPPlanner, PlannerConfig
+
+
+__all__ = [
+    "Params", "PolicyKind", "AgentConfig", "DecoderState", "DecoderOutput", "InstructionEncoder",
+    "CoGroundingDecoder", "NodeEmbedder", "Agent",
+]
+
+# An `Agent`'s variables (`{"params": ...}` as flax's `init` returns them), as every layer passes them.
+Params = Any
 
 
 class PolicyKind(enum.Enum):

@@ -4,7 +4,7 @@
   mode needs a fixed trip count): they scan vmapped decisions over the batch and run each
   decision's route updates in batch-level rounds, only as many as the batch needs, with a
   hand-written VJP (`_batch_route_updates`), optionally in groups of growing graph capacity
-  (`RolloutConfig.capacity_chunks`). Greedy rollouts run each episode's decisions as a
+  (`ExecutionConfig.capacity_chunks`). Greedy rollouts run each episode's decisions as a
   `lax.while_loop` that stops once the episode (under vmap: every episode) has ended
   (`rollout_episode`). A sampled rollout may also be compacted (`Compaction`): at the groups'
   boundaries the episodes still running are gathered into fewer rows, and later groups run on
@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from egp_jax.agent.networks import Agent, DecoderState
+from egp_jax.agent.networks import Agent, DecoderState, Params
+from egp_jax.agent.rollout_config import ExecutionConfig, RolloutConfig
 from egp_jax.agent.step import (
     Context,
     DecisionRecord,
@@ -33,7 +34,6 @@ from egp_jax.agent.step import (
     Hop,
     Mode,
     RankerRecord,
-    RolloutConfig,
     decide,
     decision_step,
     encode_batch,
@@ -53,11 +53,10 @@ from egp_jax.planning.graph import PlannerGraph
 from egp_jax.planning.masking import LARGE_NEGATIVE, masked_log_softmax
 
 __all__ = [
-    "Compaction", "CompactionReport", "Mode", "RankerRecord", "RolloutConfig", "RolloutOutput", "compacts",
+    "Compaction", "CompactionReport", "ExecutionConfig", "Mode", "RankerRecord", "RolloutConfig", "RolloutOutput", "compacts",
     "imitation_loss", "init_params", "ranker_loss", "rollout", "rollout_episode", "rollout_stream",
 ]
 
-Params = Any
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,7 +104,7 @@ class CompactionReport:
 def compacts(agent: Agent, config: RolloutConfig, sim_params: SimParams) -> bool:
     """Whether the sampled rollout of `config` can be compacted: it runs the batch-level route
     updates (`rollout`) in more than one decision group."""
-    return (config.early_exit and config.num_route_updates > 0
+    return (config.execution.early_exit and config.num_route_updates > 0
             and len(config.decision_chunks(sim_params.max_degree)) > 1)
 
 
@@ -141,8 +140,8 @@ def _fill_after_end(records: DecisionRecord, num_steps: jax.Array, graph: Planne
 
 
 def _remat(config: RolloutConfig, fn: Callable) -> Callable:
-    """`fn` (a decision), rematerialised in reverse mode if `config.remat_decisions`."""
-    return jax.checkpoint(fn) if config.remat_decisions else fn
+    """`fn` (a decision), rematerialised in reverse mode if `config.execution.remat_decisions`."""
+    return jax.checkpoint(fn) if config.execution.remat_decisions else fn
 
 
 def rollout_episode(
@@ -181,7 +180,7 @@ def rollout(
     """Rolls out a batch of episodes (vmapped). Jittable with `agent`, `config`, `mode` and
     `compaction` static.
 
-    A sampled rollout with `config.early_exit` scans the decisions over the batch and runs each
+    A sampled rollout with `config.execution.early_exit` scans the decisions over the batch and runs each
     decision's route updates at batch level, only as many rounds as the batch needs
     (`_batch_route_updates`); otherwise each episode is rolled out by `rollout_episode` under
     vmap. Both give the same outputs (tested), and the same gradients.
@@ -197,7 +196,7 @@ def rollout(
     if compaction is not None and not (mode is Mode.SAMPLE and compacts(agent, config, sim_params)):
         raise ValueError("compaction applies to sampled rollouts with batch-level route updates in several "
                          "decision groups (`compacts`)")
-    if mode is Mode.SAMPLE and config.early_exit and config.num_route_updates > 0:
+    if mode is Mode.SAMPLE and config.execution.early_exit and config.num_route_updates > 0:
         return _rollout_batch_updates(agent, params, config, sim_params, batch, keys, compaction)
     carry, records = jax.vmap(
         lambda e, k: rollout_episode(agent, params, config, sim_params, e, k, mode)

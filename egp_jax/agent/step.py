@@ -27,14 +27,15 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
 from egp_jax.agent import supervision
-from egp_jax.agent.networks import Agent, DecoderOutput, DecoderState, PolicyKind
+from egp_jax.agent.networks import Agent, DecoderOutput, DecoderState, PolicyKind, Params
+from egp_jax.agent.rollout_config import RolloutConfig
 from egp_jax.agent.supervision import DtwRow, Supervision, TargetInputs
 from egp_jax.compiled import per_model_cache
 from egp_jax.env import simulator
@@ -47,7 +48,15 @@ from egp_jax.planning import graph as graph_lib
 from egp_jax.planning.graph import PlannerGraph
 from egp_jax.planning.masking import LARGE_NEGATIVE
 
-Params = Any
+
+__all__ = [
+    "Mode", "RankerRecord", "DecisionRecord", "EpisodeCarry", "Context", "select", "encode_batch",
+    "start_episode", "init_params", "Perception", "observe_and_embed", "candidate_inputs",
+    "decoder_step", "decode", "node_embeddings", "grow_graph", "score_actions", "KnownRoutes",
+    "routed_slots", "known_routes", "supervision_target", "ranker_template", "ranker_record",
+    "choose_action", "Hop", "walk", "update_decoder", "update_along_route", "walk_route", "exits_early",
+    "decide", "decision_step", "inactive_record",
+]
 
 
 class Mode(enum.Enum):
@@ -56,124 +65,6 @@ class Mode(enum.Enum):
     # The supervision's own choice (the imitation target) instead of the policy's: the agent a
     # perfect imitator would be, so its scores are the ceiling of what the supervision teaches.
     TEACHER = "teacher"
-
-
-@dataclasses.dataclass(frozen=True)
-class RolloutConfig:
-    """Static sizes and switches of a rollout.
-
-    `max_nodes`/`max_edges` default to `graph.default_capacity(max_decisions, D, top_k)` for
-    the world's largest degree D (`capacity`), which no episode can overflow; `max_route_hops`
-    bounds a graph jump's hops (a route runs through visited nodes only, so `max_decisions + 1` hops always suffice: intermediates are distinct
-    visited nodes). Along a jump the decoder is updated on every intermediate hop
-    (`update_along_route`, as the paper) or, with `max_route_updates = u`, on the last u of them:
-    a speed knob, since under vmap each possible update is computed for every episode.
-
-    `early_exit` skips work no episode of the batch needs, with the same outputs. Greedy
-    (`Mode.ARGMAX`) rollouts run the decisions and each jump's decoder updates as
-    `lax.while_loop`s that stop once no episode needs another one. Sampled (training) rollouts
-    must scan their decisions (reverse mode needs a fixed trip count) but run each decision's
-    route updates in batch-level rounds, only as many as the batch needs, with a hand-written
-    VJP (`_batch_route_updates`). Off, every slot is scanned. (Within a decision, the known
-    routes and the nDTW target always stop after the longest route: integer work that no
-    gradient passes through.)
-
-    `capacity_chunks` > 1 scans a sampled rollout's decisions in that many groups, each with the
-    graph in only as many slots as it can fill by then (`decision_chunks`): the early decisions'
-    planner, routes and supervision run on a fraction of the slots. The outputs are padded back
-    to `capacity` and equal the single-group rollout's (tested); each group compiles its own
-    decision body.
-
-    `max_jump_hops` (None: any) restricts the actions to nodes at most that many hops away on
-    the known graph, plus STOP: 1 takes graph jumps away from a trained EGP agent at test time
-    (a diagnostic of what its jumps are worth); training leaves it None.
-
-    `ranker_loss` weighs a second cross-entropy, on the base agent's local logits, for an EGP
-    agent: those logits rank the candidates of top-K expansion (`grow_graph`), and the planner's
-    loss never reaches them. The target is the local baseline's: the same `supervision` rule,
-    restricted to the current viewpoint's candidates and STOP (`ranker_record`). None (the
-    default) trains the ranking exactly when it decides something, i.e. when `top_k` is below the
-    world's largest degree (weight 1.0; 0.0 otherwise: with every candidate kept the ranking
-    changes nothing). The local agent's loss already is this one; it never adds the term.
-
-    `compaction` runs training's rollout compacted: at each boundary of those groups where the
-    batch has fewer episodes still running, they are gathered into fewer rows and the later
-    groups run on those only, in one of a few compiled variants chosen from recent steps; a step
-    whose running episodes do not fit runs again wider (`egp_jax.training.state.
-    CompactingTrainStep`, `rollout.Compaction`). The same steps, outputs and gradients (tested):
-    an execution setting, as `capacity_chunks`.
-
-    `remat_decisions` rematerialises each sampled decision in the backward pass
-    (`jax.checkpoint`): reverse mode then keeps a decision's inputs only, not its intermediates,
-    and recomputes it, trading step time for memory where memory bounds the batch (a GPU);
-    experiments/bench/README.md has the measured trade.
-    """
-
-    max_decisions: int = 10
-    top_k: int = 16
-    max_nodes: int | None = None
-    max_edges: int | None = None
-    max_route_hops: int | None = None
-    update_along_route: bool = True
-    max_route_updates: int | None = None
-    supervision: Supervision = Supervision.GRAPH_NDTW
-    early_exit: bool = True
-    remat_decisions: bool = False
-    capacity_chunks: int = 1
-    max_jump_hops: int | None = None
-    ranker_loss: float | None = None
-    compaction: bool = False
-
-    def ranker_weight(self, policy: PolicyKind, max_degree: int) -> float:
-        """The weight of the top-K ranker's loss for `policy` in a world of degree `max_degree`
-        (see `ranker_loss`); 0.0: the rollout records no `RankerRecord`."""
-        if policy is not PolicyKind.EGP:
-            return 0.0
-        if self.ranker_loss is not None:
-            if not self.ranker_loss >= 0.0:
-                raise ValueError(f"rollout.ranker_loss must be >= 0 (or null: automatic), got {self.ranker_loss}")
-            return float(self.ranker_loss)
-        return 1.0 if self.top_k < max_degree else 0.0
-
-    def decision_chunks(self, max_degree: int) -> list[tuple[int, int, int, int]]:
-        """The sampled rollout's decisions in `capacity_chunks` groups, each scanned with the
-        graph in as many slots as it can fill by the group's last decision
-        (`graph.capacity_at`): `[(first, end, max_nodes, max_edges)]`, earlier groups longer.
-        One group is the whole rollout at `capacity`."""
-        full = self.capacity(max_degree)
-        count = max(1, min(self.capacity_chunks, self.max_decisions))
-        if count == 1:
-            return [(0, self.max_decisions, *full)]
-        sizes = [self.max_decisions // count + (i < self.max_decisions % count) for i in range(count)]
-        out, first = [], 0
-        for size in sizes:
-            end = first + size
-            nodes, edges = graph_lib.capacity_at(end - 1, max_degree, self.top_k)
-            out.append((first, end, min(nodes, full[0]), min(edges, full[1])))
-            first = end
-        return out
-
-    def capacity(self, max_degree: int) -> tuple[int, int]:
-        """(max_nodes, max_edges) of the agent's graph in a world of largest degree
-        `max_degree` (`SimParams.max_degree`: 13 on R2R, giving 134 and 266 at 10 decisions)."""
-        nodes, edges = graph_lib.default_capacity(self.max_decisions, max_degree, self.top_k)
-        return (self.max_nodes or nodes, self.max_edges or edges)
-
-    @property
-    def route_hops(self) -> int:
-        return self.max_route_hops or self.max_decisions + 1
-
-    @property
-    def num_route_updates(self) -> int:
-        """Decoder updates per graph jump: every intermediate hop, unless capped or turned off."""
-        if not self.update_along_route:
-            return 0
-        full = self.route_hops - 1
-        return full if self.max_route_updates is None else min(self.max_route_updates, full)
-
-    @property
-    def max_trajectory_len(self) -> int:
-        return 1 + self.max_decisions * self.route_hops
 
 
 @struct.dataclass
@@ -227,14 +118,96 @@ class Context(NamedTuple):
     mode: Mode
 
 
-def candidate_inputs(obs: Observation) -> jax.Array:
-    """[D, F + 128] view feature ++ direction feature of each candidate."""
-    return jnp.concatenate([obs.candidate_features, obs.candidate_angles], axis=-1)
-
-
 def select(pred: jax.Array, on_true, on_false):
     """`on_true` where `pred`, else `on_false`, leaf by leaf (a pytree `jnp.where`)."""
     return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
+
+
+# ---------------------------------------------------------------------------------------------
+# Before the first decision: the instruction's encoding, the episode's start, the parameters.
+
+
+def encode_batch(agent: Agent, params: Params, batch: EpisodeBatch) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """[B] instruction encodings: per-token contexts and the decoder's initial h, c."""
+    return jax.vmap(
+        lambda tokens, mask: agent.apply({"params": params}, tokens, mask, method=Agent.encode)
+    )(batch.tokens, batch.token_mask)
+
+
+def start_episode(
+    agent: Agent, config: RolloutConfig, sim_params: SimParams, episode: EpisodeBatch,
+    h0: jax.Array, c0: jax.Array, key: jax.Array, capacity: tuple[int, int] | None = None,
+) -> EpisodeCarry:
+    """The carry of one episode before its first decision (unbatched), given its encoding; the
+    graph has `capacity` (nodes, edges) slots, by default `config.capacity`."""
+    feature_size = sim_params.feature_size + simulator.ANGLE_FEATURE_SIZE
+    decoder = DecoderState(h=h0, c=c0, prev_action=jnp.zeros((feature_size,), jnp.float32))
+    sim_state = simulator.reset(sim_params, episode)
+    max_nodes, max_edges = capacity or config.capacity(sim_params.max_degree)
+    graph = graph_lib.init(
+        max_nodes, max_edges, agent.config.node_dim, simulator.ANGLE_FEATURE_SIZE, sim_state.viewpoint,
+        jnp.zeros((agent.config.node_dim,), jnp.float32),
+    )
+    dtw_row = supervision.dtw_extend(
+        supervision.dtw_init(episode.path.shape[0]),
+        sim_params.distances[episode.scan, episode.start, episode.path], episode.path_mask,
+    )
+    return EpisodeCarry(
+        sim_state=sim_state, decoder=decoder, graph=graph,
+        trajectory=trajectory_lib.start(sim_state, config.max_trajectory_len), dtw_row=dtw_row, key=key,
+    )
+
+
+def init_params(agent: Agent, config: RolloutConfig, sim_params: SimParams, episode: EpisodeBatch, key: jax.Array):
+    """Initialises every parameter of `agent` on one (unbatched) episode's shapes."""
+    d = sim_params.max_degree
+    feature_size = sim_params.feature_size + simulator.ANGLE_FEATURE_SIZE
+    max_nodes, max_edges = config.capacity(sim_params.max_degree)
+    node_dim = agent.config.node_dim
+    graph = graph_lib.init(
+        max_nodes, max_edges, node_dim, simulator.ANGLE_FEATURE_SIZE, episode.start, jnp.zeros((node_dim,))
+    )
+    location_dim = sim_params.feature_size + feature_size + agent.config.hidden_dim
+    return _jitted_init(agent, d, feature_size, location_dim)(key, episode.tokens, episode.token_mask, graph)
+
+
+@per_model_cache(maxsize=64)
+def _jitted_init(agent: Agent, max_degree: int, feature_size: int, location_dim: int):
+    # Jitted: initialising op by op would dispatch every planner op eagerly (tens of seconds).
+    # Cached on the (hashable) agent and sizes, so that initialising the same model again in
+    # one process (a second run, a test) neither traces nor compiles it again.
+    def init(key, tokens, token_mask, graph):
+        views, view_mask = jnp.zeros((max_degree, feature_size)), jnp.ones((max_degree,), bool)
+        return agent.init(key, tokens, token_mask, views, view_mask, jnp.zeros((location_dim,)), graph)["params"]
+
+    return jax.jit(init)
+
+
+# ---------------------------------------------------------------------------------------------
+# 1. Observe and embed: one decoder step on the current observation; the node embeddings.
+
+
+class Perception(NamedTuple):
+    """What observing the current viewpoint and one decoder step give a decision."""
+
+    obs: Observation
+    decoder: DecoderState  # after the step
+    out: DecoderOutput  # h_t, text context, local logits
+    location: jax.Array  # [Dn] location embedding of the current viewpoint
+    candidates: jax.Array  # [D, Dn] candidate embeddings
+
+
+def observe_and_embed(ctx: Context, carry: EpisodeCarry) -> Perception:
+    """Phase 1: observe, one decoder step, the location and candidate embeddings."""
+    obs = simulator.observe(ctx.sim_params, carry.sim_state)
+    decoder, out = decode(ctx, carry.decoder, obs)
+    location, candidates = node_embeddings(ctx, obs, out)
+    return Perception(obs, decoder, out, location, candidates)
+
+
+def candidate_inputs(obs: Observation) -> jax.Array:
+    """[D, F + 128] view feature ++ direction feature of each candidate."""
+    return jnp.concatenate([obs.candidate_features, obs.candidate_angles], axis=-1)
 
 
 def decoder_step(agent: Agent, params: Params, text: jax.Array, token_mask: jax.Array,
@@ -250,13 +223,6 @@ def decode(ctx: Context, state: DecoderState, obs: Observation) -> tuple[Decoder
     return decoder_step(ctx.agent, ctx.params, ctx.text, ctx.episode.token_mask, state, obs)
 
 
-def encode_batch(agent: Agent, params: Params, batch: EpisodeBatch) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """[B] instruction encodings: per-token contexts and the decoder's initial h, c."""
-    return jax.vmap(
-        lambda tokens, mask: agent.apply({"params": params}, tokens, mask, method=Agent.encode)
-    )(batch.tokens, batch.token_mask)
-
-
 def node_embeddings(ctx: Context, obs: Observation, out: DecoderOutput) -> tuple[jax.Array, jax.Array]:
     """The location embedding [Dn] of the current viewpoint (its panorama, attended view and h_t)
     and the candidates' embeddings [D, Dn]: the paper's two node networks."""
@@ -265,6 +231,159 @@ def node_embeddings(ctx: Context, obs: Observation, out: DecoderOutput) -> tuple
     return ctx.agent.apply(
         {"params": ctx.params}, location_inputs, candidate_inputs(obs), method=Agent.embed_nodes
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# 2. Grow the graph: the current node visited, the top-K candidates added as frontier nodes.
+
+
+def grow_graph(ctx: Context, graph: PlannerGraph, sim_state: SimState, seen: Perception,
+               step: jax.Array) -> PlannerGraph:
+    """Phase 2: visit the current node and expand with the top-K candidates (the local agent
+    keeps every candidate, so that its actions are all in the graph)."""
+    here, _ = graph_lib.find_slot(graph, sim_state.viewpoint)
+    graph = graph_lib.visit(graph, here, seen.location)
+    obs = seen.obs
+    top_k = ctx.config.top_k if ctx.agent.config.policy is PolicyKind.EGP else obs.candidates.shape[0]
+    return graph_lib.expand(
+        graph, obs.candidates, obs.candidate_mask, seen.candidates, obs.candidate_angles,
+        obs.candidate_distance, seen.out.local_logits, top_k, step,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. Score the actions: the planner over the graph (EGP) or the local logits.
+
+
+def score_actions(ctx: Context, graph: PlannerGraph, seen: Perception) -> tuple[jax.Array, jax.Array]:
+    """Phase 3: logits [N] over the graph's slots (LARGE_NEGATIVE off the valid actions) and the
+    valid-action mask [N]. The current slot is STOP."""
+    n, current, out = graph.max_nodes, graph.current, seen.out
+    if ctx.agent.config.policy is PolicyKind.EGP:
+        plan = ctx.agent.apply(
+            {"params": ctx.params}, graph, jnp.concatenate([out.h, out.text_context]), method=Agent.plan
+        )
+        return jnp.where(plan.action_mask, plan.logits, LARGE_NEGATIVE), plan.action_mask
+    cand_slot, found = jax.vmap(lambda vp: graph_lib.find_slot(graph, vp))(seen.obs.candidates)
+    found = found & seen.obs.candidate_mask
+    at = jnp.where(found, cand_slot, n)  # unfound candidates scatter out of range: dropped
+    logits = jnp.full((n,), LARGE_NEGATIVE).at[at].set(out.local_logits, mode="drop").at[current].set(out.stop_logit)
+    action_mask = jnp.zeros((n,), bool).at[at].set(True, mode="drop").at[current].set(True)
+    return logits, action_mask
+
+
+# ---------------------------------------------------------------------------------------------
+# 4. Known routes and the imitation target (and the top-K ranker's record).
+
+
+class KnownRoutes(NamedTuple):
+    """The shortest known routes from the current node to M slots (`known_routes`), what the
+    supervision target scores. Padding entries repeat the current slot (no hops)."""
+
+    slots: jax.Array  # [M] int32 the slots routed to, ascending
+    hops: jax.Array  # [M, H] int32 slots along each route (`graph.route`)
+    hop_mask: jax.Array  # [M, H] bool real hops
+
+
+def routed_slots(ctx: Context, graph: PlannerGraph, action_mask: jax.Array) -> jax.Array:
+    """[M] int32: the slots whose known routes a decision needs, ascending: every slot for
+    `PolicyKind.EGP` (any frontier node may be chosen; M = N), the valid actions for
+    `PolicyKind.LOCAL` (its candidates and the current node: M = D + 1, padded with the
+    current slot). The targets only ever pick a valid action, so scoring the local agent's
+    D + 1 actions instead of all N slots changes nothing but the cost: the nDTW target scores a
+    DTW along every routed slot's route, N x H x P a decision: on R4R at the never-overflowing
+    capacity (254 slots, 21 hops, paths of up to 17), 18x the local agent's share."""
+    n = graph.max_nodes
+    if ctx.agent.config.policy is PolicyKind.EGP:
+        return jnp.arange(n, dtype=jnp.int32)
+    # The local agent's actions are distinct candidate slots and the current one: at most D + 1.
+    (slots,) = jnp.nonzero(action_mask, size=ctx.sim_params.max_degree + 1, fill_value=graph.current)
+    return slots.astype(jnp.int32)
+
+
+def known_routes(ctx: Context, graph: PlannerGraph, slots: jax.Array) -> KnownRoutes:
+    """The shortest known route from the current node to each of `slots` [M] (H =
+    `config.route_hops` hops; see `graph.route`)."""
+    hops, hop_mask = jax.vmap(lambda t: graph_lib.route(graph, graph.current, t, ctx.config.route_hops))(slots)
+    return KnownRoutes(slots=slots, hops=hops, hop_mask=hop_mask)
+
+
+def supervision_target(ctx: Context, carry: EpisodeCarry, graph: PlannerGraph, action_mask: jax.Array,
+                       routes: KnownRoutes) -> jax.Array:
+    """Phase 4: the [] int32 slot the policy is trained toward (`config.supervision`; STOP for
+    an episode without a reference path), among the valid actions of `routes.slots` (which
+    hold every valid action and the current slot)."""
+    slots = routes.slots
+    inputs = TargetInputs(
+        action_mask=action_mask[slots], current=jnp.argmax(slots == graph.current).astype(jnp.int32),
+        node_viewpoint=graph.viewpoint[slots], route_distance=graph.route_distance[graph.current][slots],
+        route_viewpoints=graph.viewpoint[routes.hops], route_mask=routes.hop_mask,
+        distances=ctx.sim_params.distances[carry.sim_state.scan], path=ctx.episode.path,
+        path_mask=ctx.episode.path_mask, goal=ctx.episode.goal, dtw_row=carry.dtw_row,
+    )
+    target = slots[supervision.target(ctx.config.supervision, inputs)]
+    return jnp.where(ctx.episode.has_reference, target, graph.current)
+
+
+def ranker_template(agent: Agent, config: RolloutConfig, sim_params: SimParams) -> RankerRecord | None:
+    """A blank `RankerRecord` of the rollout's shapes, or None where the rollout records none
+    (`RolloutConfig.ranker_weight` 0; a static choice): what the drivers' record buffers and
+    `inactive_record` take."""
+    return _blank_ranker(sim_params.max_degree + 1) if _records_ranker(agent, config, sim_params) else None
+
+
+def _records_ranker(agent: Agent, config: RolloutConfig, sim_params: SimParams) -> bool:
+    return config.ranker_weight(agent.config.policy, sim_params.max_degree) > 0.0
+
+
+def _blank_ranker(size: int) -> RankerRecord:
+    """No valid action, the target STOP (the last entry), nothing to drop."""
+    return RankerRecord(logits=jnp.full((size,), LARGE_NEGATIVE), action_mask=jnp.zeros((size,), bool),
+                        target=jnp.int32(size - 1), in_graph=jnp.ones((), bool))
+
+
+def ranker_record(ctx: Context, carry: EpisodeCarry, seen: Perception, graph: PlannerGraph) -> RankerRecord:
+    """The local logits and the local baseline's target over the current viewpoint's candidates
+    and STOP: the same `config.supervision` rule as the policy's, scoring each candidate by its
+    one-hop move (a neighbour's shortest route), so that the top-K ranking learns which
+    neighbours lead along the reference even when the planner's target lies further away.
+    `graph` is the graph after this decision's expansion (whether the target made it in)."""
+    obs, out = seen.obs, seen.out
+    d = obs.candidates.shape[0]
+    here = carry.sim_state.viewpoint
+    mask = jnp.concatenate([obs.candidate_mask, jnp.ones((1,), bool)])
+    viewpoint = jnp.where(mask, jnp.concatenate([obs.candidates, here[None]]), here)
+    moves = mask & (jnp.arange(d + 1) < d)
+    inputs = TargetInputs(
+        action_mask=mask, current=jnp.int32(d), node_viewpoint=viewpoint,
+        route_distance=jnp.where(moves, jnp.concatenate([obs.candidate_distance, jnp.zeros((1,))]), 0.0),
+        route_viewpoints=viewpoint[:, None], route_mask=moves[:, None],
+        distances=ctx.sim_params.distances[carry.sim_state.scan], path=ctx.episode.path,
+        path_mask=ctx.episode.path_mask, goal=ctx.episode.goal, dtw_row=carry.dtw_row,
+    )
+    target = jnp.where(ctx.episode.has_reference, supervision.target(ctx.config.supervision, inputs), d)
+    logits = jnp.where(mask, jnp.concatenate([out.local_logits, out.stop_logit[None]]), LARGE_NEGATIVE)
+    _, found = graph_lib.find_slot(graph, viewpoint[target])
+    return RankerRecord(logits=logits, action_mask=mask, target=target.astype(jnp.int32), in_graph=found | (target == d))
+
+
+# ---------------------------------------------------------------------------------------------
+# 5. Choose the action and walk it: every hop a simulator step; the decoder along the route.
+
+
+def choose_action(ctx: Context, logits: jax.Array, target: jax.Array, key: jax.Array) -> jax.Array:
+    """Phase 5, the choice: [] int32, sampled (`Mode.SAMPLE`), the argmax, or the supervision
+    target (`Mode.TEACHER`).
+
+    Sampling is `jax.random.categorical` (argmax of logits + Gumbel noise) with the noise drawn
+    for the full capacity, so a graph held in fewer slots (`capacity_chunks`) samples the same.
+    """
+    if ctx.mode is Mode.SAMPLE:
+        noise = jax.random.gumbel(key, (ctx.config.capacity(ctx.sim_params.max_degree)[0],))[: logits.shape[0]]
+        return jnp.argmax(jax.lax.stop_gradient(logits) + noise).astype(jnp.int32)
+    if ctx.mode is Mode.TEACHER:
+        return target.astype(jnp.int32)
+    return jnp.argmax(logits).astype(jnp.int32)
 
 
 class Hop(NamedTuple):
@@ -372,162 +491,11 @@ def walk_route(
 def exits_early(ctx: Context) -> bool:
     """Whether the decision's loops stop once nothing is left to do (rollouts that are not
     differentiated: greedy and teacher)."""
-    return ctx.config.early_exit and ctx.mode is not Mode.SAMPLE
+    return ctx.config.execution.early_exit and ctx.mode is not Mode.SAMPLE
 
 
-class Perception(NamedTuple):
-    """What observing the current viewpoint and one decoder step give a decision."""
-
-    obs: Observation
-    decoder: DecoderState  # after the step
-    out: DecoderOutput  # h_t, text context, local logits
-    location: jax.Array  # [Dn] location embedding of the current viewpoint
-    candidates: jax.Array  # [D, Dn] candidate embeddings
-
-
-def observe_and_embed(ctx: Context, carry: EpisodeCarry) -> Perception:
-    """Phase 1: observe, one decoder step, the location and candidate embeddings."""
-    obs = simulator.observe(ctx.sim_params, carry.sim_state)
-    decoder, out = decode(ctx, carry.decoder, obs)
-    location, candidates = node_embeddings(ctx, obs, out)
-    return Perception(obs, decoder, out, location, candidates)
-
-
-def grow_graph(ctx: Context, graph: PlannerGraph, sim_state: SimState, seen: Perception,
-               step: jax.Array) -> PlannerGraph:
-    """Phase 2: visit the current node and expand with the top-K candidates (the local agent
-    keeps every candidate, so that its actions are all in the graph)."""
-    here, _ = graph_lib.find_slot(graph, sim_state.viewpoint)
-    graph = graph_lib.visit(graph, here, seen.location)
-    obs = seen.obs
-    top_k = ctx.config.top_k if ctx.agent.config.policy is PolicyKind.EGP else obs.candidates.shape[0]
-    return graph_lib.expand(
-        graph, obs.candidates, obs.candidate_mask, seen.candidates, obs.candidate_angles,
-        obs.candidate_distance, seen.out.local_logits, top_k, step,
-    )
-
-
-def score_actions(ctx: Context, graph: PlannerGraph, seen: Perception) -> tuple[jax.Array, jax.Array]:
-    """Phase 3: logits [N] over the graph's slots (LARGE_NEGATIVE off the valid actions) and the
-    valid-action mask [N]. The current slot is STOP."""
-    n, current, out = graph.max_nodes, graph.current, seen.out
-    if ctx.agent.config.policy is PolicyKind.EGP:
-        plan = ctx.agent.apply(
-            {"params": ctx.params}, graph, jnp.concatenate([out.h, out.text_context]), method=Agent.plan
-        )
-        return jnp.where(plan.action_mask, plan.logits, LARGE_NEGATIVE), plan.action_mask
-    cand_slot, found = jax.vmap(lambda vp: graph_lib.find_slot(graph, vp))(seen.obs.candidates)
-    found = found & seen.obs.candidate_mask
-    at = jnp.where(found, cand_slot, n)  # unfound candidates scatter out of range: dropped
-    logits = jnp.full((n,), LARGE_NEGATIVE).at[at].set(out.local_logits, mode="drop").at[current].set(out.stop_logit)
-    action_mask = jnp.zeros((n,), bool).at[at].set(True, mode="drop").at[current].set(True)
-    return logits, action_mask
-
-
-class KnownRoutes(NamedTuple):
-    """The shortest known routes from the current node to M slots (`known_routes`), what the
-    supervision target scores. Padding entries repeat the current slot (no hops)."""
-
-    slots: jax.Array  # [M] int32 the slots routed to, ascending
-    hops: jax.Array  # [M, H] int32 slots along each route (`graph.route`)
-    hop_mask: jax.Array  # [M, H] bool real hops
-
-
-def routed_slots(ctx: Context, graph: PlannerGraph, action_mask: jax.Array) -> jax.Array:
-    """[M] int32: the slots whose known routes a decision needs, ascending: every slot for
-    `PolicyKind.EGP` (any frontier node may be chosen; M = N), the valid actions for
-    `PolicyKind.LOCAL` (its candidates and the current node: M = D + 1, padded with the
-    current slot). The targets only ever pick a valid action, so scoring the local agent's
-    D + 1 actions instead of all N slots changes nothing but the cost: the nDTW target scores a
-    DTW along every routed slot's route, N x H x P a decision: on R4R at the never-overflowing
-    capacity (254 slots, 21 hops, paths of up to 17), 18x the local agent's share."""
-    n = graph.max_nodes
-    if ctx.agent.config.policy is PolicyKind.EGP:
-        return jnp.arange(n, dtype=jnp.int32)
-    # The local agent's actions are distinct candidate slots and the current one: at most D + 1.
-    (slots,) = jnp.nonzero(action_mask, size=ctx.sim_params.max_degree + 1, fill_value=graph.current)
-    return slots.astype(jnp.int32)
-
-
-def known_routes(ctx: Context, graph: PlannerGraph, slots: jax.Array) -> KnownRoutes:
-    """The shortest known route from the current node to each of `slots` [M] (H =
-    `config.route_hops` hops; see `graph.route`)."""
-    hops, hop_mask = jax.vmap(lambda t: graph_lib.route(graph, graph.current, t, ctx.config.route_hops))(slots)
-    return KnownRoutes(slots=slots, hops=hops, hop_mask=hop_mask)
-
-
-def supervision_target(ctx: Context, carry: EpisodeCarry, graph: PlannerGraph, action_mask: jax.Array,
-                       routes: KnownRoutes) -> jax.Array:
-    """Phase 4: the [] int32 slot the policy is trained toward (`config.supervision`; STOP for
-    an episode without a reference path), among the valid actions of `routes.slots` (which
-    hold every valid action and the current slot)."""
-    slots = routes.slots
-    inputs = TargetInputs(
-        action_mask=action_mask[slots], current=jnp.argmax(slots == graph.current).astype(jnp.int32),
-        node_viewpoint=graph.viewpoint[slots], route_distance=graph.route_distance[graph.current][slots],
-        route_viewpoints=graph.viewpoint[routes.hops], route_mask=routes.hop_mask,
-        distances=ctx.sim_params.distances[carry.sim_state.scan], path=ctx.episode.path,
-        path_mask=ctx.episode.path_mask, goal=ctx.episode.goal, dtw_row=carry.dtw_row,
-    )
-    target = slots[supervision.target(ctx.config.supervision, inputs)]
-    return jnp.where(ctx.episode.has_reference, target, graph.current)
-
-
-def ranker_template(agent: Agent, config: RolloutConfig, sim_params: SimParams) -> RankerRecord | None:
-    """A blank `RankerRecord` of the rollout's shapes, or None where the rollout records none
-    (`RolloutConfig.ranker_weight` 0; a static choice): what the drivers' record buffers and
-    `inactive_record` take."""
-    return _blank_ranker(sim_params.max_degree + 1) if _records_ranker(agent, config, sim_params) else None
-
-
-def _records_ranker(agent: Agent, config: RolloutConfig, sim_params: SimParams) -> bool:
-    return config.ranker_weight(agent.config.policy, sim_params.max_degree) > 0.0
-
-
-def _blank_ranker(size: int) -> RankerRecord:
-    """No valid action, the target STOP (the last entry), nothing to drop."""
-    return RankerRecord(logits=jnp.full((size,), LARGE_NEGATIVE), action_mask=jnp.zeros((size,), bool),
-                        target=jnp.int32(size - 1), in_graph=jnp.ones((), bool))
-
-
-def ranker_record(ctx: Context, carry: EpisodeCarry, seen: Perception, graph: PlannerGraph) -> RankerRecord:
-    """The local logits and the local baseline's target over the current viewpoint's candidates
-    and STOP: the same `config.supervision` rule as the policy's, scoring each candidate by its
-    one-hop move (a neighbour's shortest route), so that the top-K ranking learns which
-    neighbours lead along the reference even when the planner's target lies further away.
-    `graph` is the graph after this decision's expansion (whether the target made it in)."""
-    obs, out = seen.obs, seen.out
-    d = obs.candidates.shape[0]
-    here = carry.sim_state.viewpoint
-    mask = jnp.concatenate([obs.candidate_mask, jnp.ones((1,), bool)])
-    viewpoint = jnp.where(mask, jnp.concatenate([obs.candidates, here[None]]), here)
-    moves = mask & (jnp.arange(d + 1) < d)
-    inputs = TargetInputs(
-        action_mask=mask, current=jnp.int32(d), node_viewpoint=viewpoint,
-        route_distance=jnp.where(moves, jnp.concatenate([obs.candidate_distance, jnp.zeros((1,))]), 0.0),
-        route_viewpoints=viewpoint[:, None], route_mask=moves[:, None],
-        distances=ctx.sim_params.distances[carry.sim_state.scan], path=ctx.episode.path,
-        path_mask=ctx.episode.path_mask, goal=ctx.episode.goal, dtw_row=carry.dtw_row,
-    )
-    target = jnp.where(ctx.episode.has_reference, supervision.target(ctx.config.supervision, inputs), d)
-    logits = jnp.where(mask, jnp.concatenate([out.local_logits, out.stop_logit[None]]), LARGE_NEGATIVE)
-    _, found = graph_lib.find_slot(graph, viewpoint[target])
-    return RankerRecord(logits=logits, action_mask=mask, target=target.astype(jnp.int32), in_graph=found | (target == d))
-
-
-def choose_action(ctx: Context, logits: jax.Array, target: jax.Array, key: jax.Array) -> jax.Array:
-    """Phase 5, the choice: [] int32, sampled (`Mode.SAMPLE`), the argmax, or the supervision
-    target (`Mode.TEACHER`).
-
-    Sampling is `jax.random.categorical` (argmax of logits + Gumbel noise) with the noise drawn
-    for the full capacity, so a graph held in fewer slots (`capacity_chunks`) samples the same.
-    """
-    if ctx.mode is Mode.SAMPLE:
-        noise = jax.random.gumbel(key, (ctx.config.capacity(ctx.sim_params.max_degree)[0],))[: logits.shape[0]]
-        return jnp.argmax(jax.lax.stop_gradient(logits) + noise).astype(jnp.int32)
-    if ctx.mode is Mode.TEACHER:
-        return target.astype(jnp.int32)
-    return jnp.argmax(logits).astype(jnp.int32)
+# ---------------------------------------------------------------------------------------------
+# The decision: the phases in order (what the drivers scan), and a finished episode's record.
 
 
 def decide(ctx: Context, carry: EpisodeCarry, step: jax.Array) -> tuple[EpisodeCarry, DecisionRecord, Hop]:
@@ -593,52 +561,3 @@ def inactive_record(graph: PlannerGraph, ranker: RankerRecord | None = None) -> 
         num_nodes=jnp.sum(graph.node_mask.astype(jnp.int32)), route_hops=jnp.zeros((), jnp.int32),
         action_added=graph.step_added[graph.current], target_hops=jnp.zeros((), jnp.int32), ranker=ranker,
     )
-
-
-def start_episode(
-    agent: Agent, config: RolloutConfig, sim_params: SimParams, episode: EpisodeBatch,
-    h0: jax.Array, c0: jax.Array, key: jax.Array, capacity: tuple[int, int] | None = None,
-) -> EpisodeCarry:
-    """The carry of one episode before its first decision (unbatched), given its encoding; the
-    graph has `capacity` (nodes, edges) slots, by default `config.capacity`."""
-    feature_size = sim_params.feature_size + simulator.ANGLE_FEATURE_SIZE
-    decoder = DecoderState(h=h0, c=c0, prev_action=jnp.zeros((feature_size,), jnp.float32))
-    sim_state = simulator.reset(sim_params, episode)
-    max_nodes, max_edges = capacity or config.capacity(sim_params.max_degree)
-    graph = graph_lib.init(
-        max_nodes, max_edges, agent.config.node_dim, simulator.ANGLE_FEATURE_SIZE, sim_state.viewpoint,
-        jnp.zeros((agent.config.node_dim,), jnp.float32),
-    )
-    dtw_row = supervision.dtw_extend(
-        supervision.dtw_init(episode.path.shape[0]),
-        sim_params.distances[episode.scan, episode.start, episode.path], episode.path_mask,
-    )
-    return EpisodeCarry(
-        sim_state=sim_state, decoder=decoder, graph=graph,
-        trajectory=trajectory_lib.start(sim_state, config.max_trajectory_len), dtw_row=dtw_row, key=key,
-    )
-
-
-def init_params(agent: Agent, config: RolloutConfig, sim_params: SimParams, episode: EpisodeBatch, key: jax.Array):
-    """Initialises every parameter of `agent` on one (unbatched) episode's shapes."""
-    d = sim_params.max_degree
-    feature_size = sim_params.feature_size + simulator.ANGLE_FEATURE_SIZE
-    max_nodes, max_edges = config.capacity(sim_params.max_degree)
-    node_dim = agent.config.node_dim
-    graph = graph_lib.init(
-        max_nodes, max_edges, node_dim, simulator.ANGLE_FEATURE_SIZE, episode.start, jnp.zeros((node_dim,))
-    )
-    location_dim = sim_params.feature_size + feature_size + agent.config.hidden_dim
-    return _jitted_init(agent, d, feature_size, location_dim)(key, episode.tokens, episode.token_mask, graph)
-
-
-@per_model_cache(maxsize=64)
-def _jitted_init(agent: Agent, max_degree: int, feature_size: int, location_dim: int):
-    # Jitted: initialising op by op would dispatch every planner op eagerly (tens of seconds).
-    # Cached on the (hashable) agent and sizes, so that initialising the same model again in
-    # one process (a second run, a test) neither traces nor compiles it again.
-    def init(key, tokens, token_mask, graph):
-        views, view_mask = jnp.zeros((max_degree, feature_size)), jnp.ones((max_degree,), bool)
-        return agent.init(key, tokens, token_mask, views, view_mask, jnp.zeros((location_dim,)), graph)["params"]
-
-    return jax.jit(init)

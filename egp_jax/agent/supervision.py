@@ -26,6 +26,12 @@ from flax import struct
 
 from egp_jax.errors import parse_enum
 
+
+__all__ = [
+    "SUCCESS_DISTANCE", "Supervision", "DtwRow", "dtw_init", "dtw_extend", "ndtw_from_row",
+    "TargetInputs", "shortest_target", "furthest_target", "ndtw_target", "target",
+]
+
 SUCCESS_DISTANCE = 3.0  # metres, the R2R success threshold (also nDTW's normaliser)
 _BIG = 1.0e9  # finite "infinity" for DTW cells, so no inf - inf or inf * 0 ever appears
 

@@ -2,3 +2,8 @@
 (`simulator`, `trajectory`), R2R/R4R episodes and their tokenizer, image features, datasets,
 R4R construction, statistics and the embedded benchmark's generator (`synth`).
 """
+
+__all__ = [
+    "dataset", "episodes", "features", "r4r", "simulator", "stats", "synth", "tokenizer", "trajectory",
+    "world",
+]

@@ -35,8 +35,8 @@ from egp_jax.evaluation import metrics as metrics_lib
 from egp_jax.evaluation import reference_agents
 
 __all__ = [
-    "EPISODES_PER_SLOT", "decision_statistics", "decision_summary", "evaluate_run", "evaluate_split",
-    "evaluate_teacher", "format_table", "model_rollout_fn", "reference_rollout_fn", "reference_scan_hops",
+    "EPISODES_PER_SLOT", "decision_statistics", "decision_summary", "evaluate_split",
+    "format_table", "model_rollout_fn", "reference_rollout_fn", "reference_scan_hops",
     "RolloutFn", "run_reference_agent", "SplitResult", "stream_slots", "write_result",
 ]
 

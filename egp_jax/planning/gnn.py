@@ -49,6 +49,11 @@ from egp_jax.initializers import TORCH_RNN_INIT
 from egp_jax.planning.graph import NUM_EDGE_TYPES, PlannerGraph
 
 
+__all__ = [
+    "EdgeList", "edges_from_graph", "fully_connected_edges", "ONE_HOT_MAX_PAIRS", "Incidence", "GNN",
+]
+
+
 @struct.dataclass
 class EdgeList:
     """A weighted, typed, padded edge list: the input format of `GNN`.

@@ -14,7 +14,7 @@ permutation per epoch drawn from `(seed, epoch)`), and the rollout key of step `
 the key carried in the `TrainState`. A run resumed from its checkpoint at step `s` therefore
 replays exactly the steps an uninterrupted run takes (`egp_jax.training.train`).
 
-Batch compaction (`RolloutConfig.compaction`, `CompactingTrainStep`): the same step, its later
+Batch compaction (`ExecutionConfig.compaction`, `CompactingTrainStep`): the same step, its later
 decision groups run on the episodes still running only, in one of a few compiled variants
 chosen on the host; a step whose running episodes do not fit its variant runs again, wider, so
 every step computes what `train_step` computes.
@@ -35,7 +35,7 @@ import optax
 from flax import struct
 
 from egp_jax.agent import rollout
-from egp_jax.agent.networks import Agent
+from egp_jax.agent.networks import Agent, Params
 from egp_jax.agent.rollout import Compaction, CompactionReport, Mode, RolloutConfig
 from egp_jax.compiled import per_model_cache
 from egp_jax.config import Config, OptimConfig
@@ -44,7 +44,13 @@ from egp_jax.env.episodes import EpisodeBatch
 from egp_jax.env.world import SimParams
 from egp_jax import parallel
 
-Params = Any
+
+__all__ = [
+    "TrainState", "StepMetrics", "make_agent", "make_optimizer", "batch_indices", "init_train_state",
+    "train_step", "compacted_train_step", "make_train_step", "make_compacting_train_step",
+    "CompactingTrainStep", "effective_config", "fresh_train_state",
+]
+
 
 
 @struct.dataclass
@@ -206,13 +212,13 @@ def make_compacting_train_step(
     agent: Agent, rollout_config: RolloutConfig, optim: OptimConfig, mesh: jax.sharding.Mesh | None = None,
 ) -> "CompactingTrainStep":
     """The train step as training runs it: `make_train_step`'s, compacted where
-    `rollout_config.compaction` is on (`CompactingTrainStep`); the same call, the same results."""
+    `rollout_config.execution.compaction` is on (`CompactingTrainStep`); the same call, the same results."""
     return CompactingTrainStep(agent, rollout_config, optim, mesh)
 
 
 class CompactingTrainStep:
     """`make_train_step`'s step, `(train_state, sim_params, batch) -> (train_state, metrics)`,
-    with batch compaction (`rollout.Compaction`) where `rollout_config.compaction` is on and
+    with batch compaction (`rollout.Compaction`) where `rollout_config.execution.compaction` is on and
     the rollout compacts (`rollout.compacts`); otherwise it is `make_train_step`'s program.
 
     Each step runs one compiled variant: the rows each decision group holds per block of the
@@ -254,7 +260,7 @@ class CompactingTrainStep:
 
     def enabled(self, sim_params: SimParams) -> bool:
         """Whether steps are compacted: the config asks for it and its rollout compacts."""
-        return self.rollout_config.compaction and rollout.compacts(self.agent, self.rollout_config, sim_params)
+        return self.rollout_config.execution.compaction and rollout.compacts(self.agent, self.rollout_config, sim_params)
 
     def __call__(self, train_state: TrainState, sim_params: SimParams, batch: EpisodeBatch
                  ) -> tuple[TrainState, StepMetrics]:

@@ -67,16 +67,18 @@ from egp_jax.training.state import (
     make_compacting_train_step,
 )
 
+
+__all__ = [
+    "BEST_SPLIT", "SELECT_METRICS", "RESUMABLE_CHANGES", "synth_size_of", "prepare_dataset",
+    "training_splits", "config_differences", "train", "move_run_aside",
+]
+
 BEST_SPLIT = "val_unseen"  # the best checkpoint is chosen on this split when it is evaluated
 SELECT_METRICS = config_lib.SELECT_METRICS  # the valid `Config.select_metric`s and their printed names
 # Fields that may change when a run is resumed: the schedule, the hardware and how the rollout
-# is computed (each choice gives the same outputs and gradients, tested), not the model, the
-# data or the optimisation, which would make the resumed run a different run.
-RESUMABLE_CHANGES = (
-    "num_iterations", "eval_every", "log_every", "checkpoint_every", "max_checkpoints", "devices",
-    "eval_batch_size", "data.max_eval_episodes", "data.eval_splits",
-    "rollout.early_exit", "rollout.remat_decisions", "rollout.capacity_chunks", "rollout.compaction",
-)
+# is computed (`config.RUN_SETTINGS`), not the model, the data or the optimisation, which would
+# make the resumed run a different run.
+RESUMABLE_CHANGES = config_lib.RUN_SETTINGS
 
 
 # ---------------------------------------------------------------------------------------------
@@ -264,7 +266,7 @@ def _open_run(cfg: Config, run_dir: pathlib.Path, resume: bool, restart: bool, g
     config_path = run_dir / CONFIG_FILE
     if resume and config_path.is_file():
         changed = [k for k in config_differences(read_run_config(run_dir), cfg)
-                   if not any(k == f or k.startswith(f + ".") for f in RESUMABLE_CHANGES)]
+                   if not config_lib.covers(RESUMABLE_CHANGES, k)]
         if changed:
             raise RunFolderError(f"{config_path}: cannot resume with a different config; changed fields: {changed}")
     return cfg, dataset

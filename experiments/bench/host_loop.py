@@ -27,22 +27,21 @@ What it implements is the greedy (`Mode.ARGMAX`) rollout of the EGP policy (`Pol
 `HostLoopRollout` refuses, with a ValueError naming the setting, a configuration whose jitted
 rollout would compute something it does not: a local-policy agent, actions restricted by
 `max_jump_hops` (below the route length), and the top-K ranker's records (`ranker_loss`, or its
-automatic default where `top_k` is below the world's degree). The execution settings that
-change no greedy output are accepted: `capacity_chunks` (only sampled rollouts are grouped),
-`early_exit` and `remat_decisions`. Nothing here is jittable.
+automatic default where `top_k` is below the world's degree). Every `execution` setting is
+accepted, since none changes a greedy output (`capacity_chunks` and `compaction` group and
+compact sampled rollouts only). Nothing here is jittable.
 """
 from __future__ import annotations
 
 import dataclasses
 import heapq
 import math
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from egp_jax.agent.networks import Agent, DecoderState, PolicyKind
+from egp_jax.agent.networks import Agent, DecoderState, Params, PolicyKind
 from egp_jax.agent.rollout import RolloutConfig, RolloutOutput
 from egp_jax.agent.supervision import SUCCESS_DISTANCE, Supervision
 from egp_jax.env.episodes import EpisodeBatch
@@ -53,7 +52,6 @@ from egp_jax.planning import graph as graph_lib
 from egp_jax.planning.graph import EdgeType, PlannerGraph
 from egp_jax.planning.masking import LARGE_NEGATIVE
 
-Params = Any
 _BIG = np.float32(1.0e9)  # DTW "infinity", as egp_jax.agent.supervision
 _VIEW_STEP = np.float32(math.radians(30.0))
 _TWO_PI = np.float32(2.0 * np.pi)

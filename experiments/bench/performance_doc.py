@@ -227,14 +227,14 @@ def render(path: pathlib.Path, results: dict[str, Any], bench_dir: pathlib.Path,
     ]
     for name, t in targets.items():
         mark = "reported" if t.get("holds") is None else ("yes" if t["holds"] else "**no**")
-        extra = (f" ({t['speedup_over_original']:.2f}x faster than the original's {report.ORIGINAL_ITERATION_S} s)"
+        extra = (f" ({t['speedup_over_original']:.2f}x faster than the original's {t['original_s']} s)"
                  if "speedup_over_original" in t else "")
         lines.append(f"| {name} | {_fmt(t.get('value'))}{extra} | {mark} |")
     lines += [
         "",
-        f"The original PyTorch code's iteration ({report.ORIGINAL_ITERATION_S} s) was measured on one host class "
-        "(`experiments/bench/report.py`, `ORIGINAL_ITERATION_S`); a ratio to it means something only on that "
-        "host class.",
+        "The original PyTorch code's iteration was measured on two host classes (`experiments/bench/report.py`, "
+        "`ORIGINAL_ITERATION_BY_HOST`: " + ", ".join(f"{s} s on {h}" for h, s in report.ORIGINAL_ITERATION_BY_HOST.items())
+        + "); a ratio to it is given only on the host class it was measured on.",
         "",
         "## Key numbers",
         "",

@@ -1,4 +1,4 @@
-"""Rematerialised decisions (`RolloutConfig.remat_decisions`) against the plain train step.
+"""Rematerialised decisions (`ExecutionConfig.remat_decisions`) against the plain train step.
 
     python -m experiments.bench.remat --batch 28 64 --reps 4 --out runs/bench/remat.json
 
@@ -40,7 +40,7 @@ VARIANTS = ("plain", "remat")
 def measure(variant: str, batch_size: int, reps: int, data_dir: pathlib.Path) -> dict:
     """One variant's train step at `batch_size`: compile, memory, step times (this process)."""
     bench = workload.setup(workload.full_settings(), data_dir)
-    rollout = dataclasses.replace(bench.cfg.rollout, remat_decisions=variant == "remat")
+    rollout = bench.cfg.rollout.executed(remat_decisions=variant == "remat")
     optimizer = state_lib.make_optimizer(bench.cfg.optim)
     step_fn = state_lib.make_train_step(bench.agent, rollout, bench.cfg.optim)
     state = bench.train_state(optimizer)

@@ -5,24 +5,48 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["ORIGINAL_ITERATION_S", "format_table", "targets"]
+__all__ = ["ORIGINAL_ITERATION_BY_HOST", "ORIGINAL_ITERATION_S", "format_table", "original_iteration_s", "targets"]
 
 # One training iteration of the original PyTorch code at batch 28 (its own classes with the
 # authors' R2R arguments, a stand-in simulator over the real graphs, 2048-d features), measured
-# alternating with egp_jax's `r2r` step on the 2-core host class of this project on 2026-12-16:
-# 19.05 s (rollout 5.56 s, backward and Adam 13.30 s). Ratios to it are only meaningful on
-# that host class.
-ORIGINAL_ITERATION_S = 19.05
+# alternating with egp_jax's `r2r` step on two 2-core host classes of this project: 19.05 s on
+# the Intel Xeon @ 2.00GHz of 2026-12-16 (rollout 5.56 s, backward and Adam 13.30 s), and 22.53 s
+# on the AMD EPYC of 2026-12-21 (3 repetitions each, alternated; egp_jax's `r2r` 6.85 s there).
+# Keyed by the CPU model string as `provenance.cpu_model()` reads it (a prefix); a ratio to the
+# original is reported only on a host class it was measured on.
+ORIGINAL_ITERATION_BY_HOST = {"Intel(R) Xeon(R) Processor @ 2.00GHz": 19.05, "AMD EPYC": 22.53}
+ORIGINAL_ITERATION_S = ORIGINAL_ITERATION_BY_HOST["Intel(R) Xeon(R) Processor @ 2.00GHz"]  # the first host's
+
+
+def original_iteration_s(cpu: str | None) -> tuple[str, float] | None:
+    """The host class and the original's iteration seconds measured on it for CPU model `cpu`
+    (None: the original was never measured on this host class)."""
+    for host, seconds in ORIGINAL_ITERATION_BY_HOST.items():
+        if cpu and cpu.startswith(host):
+            return host, seconds
+    return None
+
+
+def _against_original(results: dict, seconds: float) -> str:
+    original = original_iteration_s(results.get("machine", {}).get("cpu"))
+    if original is None:
+        return "the original PyTorch code was not measured on this host class"
+    host, theirs = original
+    return f"the original PyTorch code's {theirs} s on this host class ({host}) is {theirs / seconds:.2f}x that"
 
 
 def targets(results: dict) -> dict[str, Any]:
     """The issue's targets, each with the measured value and whether it holds."""
     out = {}
     it = results["train"]["iteration"]["median_s"]
-    out[f"iteration_b28_s <= {ORIGINAL_ITERATION_S / 10:.2f} (10x the original's {ORIGINAL_ITERATION_S} s)"] = {
-        "value": it, "speedup_over_original": ORIGINAL_ITERATION_S / it, "holds": it <= ORIGINAL_ITERATION_S / 10}
-    out[f"iteration_b28_s <= {ORIGINAL_ITERATION_S / 5:.2f} (5x, the first milestone)"] = {
-        "value": it, "holds": it <= ORIGINAL_ITERATION_S / 5}
+    original = original_iteration_s(results.get("machine", {}).get("cpu"))
+    if original is None:
+        out["iteration_b28_s (reported: the original was not measured on this host class)"] = {"value": it, "holds": None}
+    else:
+        host, seconds = original
+        out[f"iteration_b28_s <= {seconds / 10:.2f} (10x the original's {seconds} s on {host})"] = {
+            "value": it, "speedup_over_original": seconds / it, "original_s": seconds, "holds": it <= seconds / 10}
+        out[f"iteration_b28_s <= {seconds / 5:.2f} (5x, the first milestone)"] = {"value": it, "holds": it <= seconds / 5}
     frac = results["train"]["step"]["flops_per_s"] / results["matmul"]["flops_per_s"]
     out["train_step_fraction_of_matmul (reported)"] = {"value": frac, "holds": None}
     if "real_work" in results["train"]["step"]:
@@ -93,8 +117,7 @@ def format_table(results: dict) -> str:
                      f"compile {fw['compile']['total_s']:.1f} s, {gflops(fw['flops']['total']):.1f} GFLOP")
     lines += [
         f"full training iteration batch {it['batch']}: {it['median_s']:.3f} s "
-        f"(compile {it['compile']['total_s']:.1f} s); the original PyTorch code's {ORIGINAL_ITERATION_S} s on "
-        f"this host class is {ORIGINAL_ITERATION_S / it['median_s']:.2f}x that",
+        f"(compile {it['compile']['total_s']:.1f} s); " + _against_original(results, it["median_s"]),
     ]
     if "real_work" in st:
         rw = st["real_work"]

@@ -28,15 +28,11 @@ def row_config(table: Table, row: Row, seed: int, data_dir: str | None = None) -
                            seed=seed)
 
 
-# Config fields a record's fingerprint leaves out: the schedule, the hardware, how the rollout
-# is computed (same outputs), where the data sits and what the data implies. Fixed here rather
-# than derived from `train.RESUMABLE_CHANGES`, so that recorded rows stay valid when that list
-# grows; tests/test_results.py pins the fingerprints of the main table's rows.
-FINGERPRINT_SKIP = (
-    "num_iterations", "eval_every", "log_every", "checkpoint_every", "max_checkpoints", "devices",
-    "eval_batch_size", "data.max_eval_episodes", "data.eval_splits", "data.data_dir", "agent.vocab_size",
-    "rollout.early_exit", "rollout.remat_decisions", "rollout.capacity_chunks", "rollout.compaction",
-)
+# Config fields a record's fingerprint leaves out: the run settings (the schedule, the hardware,
+# how the rollout is computed: `config.RUN_SETTINGS`, the same outputs), where the data sits and
+# what the data implies. tests/test_results.py pins the fingerprints of the main table's rows, so
+# that a change to these rules cannot silently retire the committed records.
+FINGERPRINT_SKIP = (*config_lib.RUN_SETTINGS, "data.data_dir", "agent.vocab_size")
 # Config fields added after rows were recorded, with the value every earlier run had: at that
 # value a field is left out of the fingerprint, so that adding a field keeps the records valid.
 FINGERPRINT_LATER_FIELDS = {"rollout.max_jump_hops": None, "rollout.ranker_loss": None, "select_metric": "spl"}
@@ -46,7 +42,7 @@ def fingerprint(cfg: Config) -> str:
     """A short hash of what makes a run this run: every config field but `FINGERPRINT_SKIP` (and
     `FINGERPRINT_LATER_FIELDS` at their old values)."""
     flat = config_lib.flatten(cfg)
-    kept = {k: v for k, v in flat.items() if not any(k == f or k.startswith(f + ".") for f in FINGERPRINT_SKIP)
+    kept = {k: v for k, v in flat.items() if not config_lib.covers(FINGERPRINT_SKIP, k)
             and not (k in FINGERPRINT_LATER_FIELDS and v == FINGERPRINT_LATER_FIELDS[k])}
     return hashlib.sha256(json.dumps(kept, sort_keys=True).encode()).hexdigest()[:16]
 

@@ -10,3 +10,5 @@
 
 and `work`, what the train and presets sections share: a sampled rollout's real work.
 """
+
+__all__ = ["breakdown", "matmul", "presets", "rollout", "scaling", "train", "work"]

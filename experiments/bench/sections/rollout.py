@@ -80,7 +80,7 @@ def measure_rollout(bench: Bench) -> dict[str, Any]:
     cfg, agent, sp = bench.cfg, bench.agent, bench.dataset.sim_params
     key = jax.random.key(1)
     host = HostLoopRollout(agent, cfg.rollout, sp)
-    scan_config = dataclasses.replace(cfg.rollout, early_exit=False)
+    scan_config = cfg.rollout.executed(early_exit=False)
 
     def jitted(params, sim_params, batch, key):
         return rollout_lib.rollout(agent, params, cfg.rollout, sim_params, batch, key, Mode.ARGMAX)
