@@ -157,6 +157,23 @@ def _table_section(table: Table, record_root: pathlib.Path) -> list[str]:
     return lines
 
 
+def _diagnostics_section(record_root: pathlib.Path) -> list[str]:
+    """The diagnostics' records (`experiments.results.diagnostics`), one line each: the title of
+    its page and the commit and date that made it."""
+    pages = sorted((record_root / "diagnostics").glob("*.md"))
+    if not pages:
+        return []
+    lines = ["## Diagnostics", "", "Measurements beside the tables, each with a record of its own "
+             "(`python -m experiments.results.diagnostics NAME`):", ""]
+    for page in pages:
+        text = page.read_text().splitlines()
+        title = text[0].removeprefix("# ").strip() if text else page.stem
+        made = next((line for line in text if line.startswith("Command:")), "")
+        where = made[made.index("Made "):].split(";")[0].removesuffix(".") if "Made " in made else "made: unknown"
+        lines.append(f"- [{title}](diagnostics/{page.name}): {where[0].lower() + where[1:]}")
+    return [*lines, ""]
+
+
 def write_overview(record_root: str | pathlib.Path = "docs/results", tables: tuple[str, ...] = REPORTED_TABLES,
                    readme: str | pathlib.Path | None = "README.md") -> pathlib.Path:
     """Writes `<record_root>/README.md` and, when `readme` is given and has the markers, the
@@ -170,6 +187,7 @@ def write_overview(record_root: str | pathlib.Path = "docs/results", tables: tup
              "## At a glance", "", at_a_glance(record_root, tables)]
     for name in tables:
         lines += _table_section(get_table(name), record_root)
+    lines += _diagnostics_section(record_root)
     out = record_root / "README.md"
     fileio.atomic_write_text(out, "\n".join(lines).rstrip() + "\n")
     if readme is not None and pathlib.Path(readme).is_file():
