@@ -46,7 +46,7 @@ def is_full_run(results: dict[str, Any]) -> bool:
 
 
 def _date(results: dict[str, Any]) -> str:
-    return str(results.get("machine", {}).get("date", ""))
+    return str(results.get("machine", {}).get("date", "") or (results.get("provenance") or {}).get("time") or "")
 
 
 def latest_full_run(bench_dir: pathlib.Path) -> tuple[pathlib.Path, dict[str, Any]]:
@@ -181,6 +181,20 @@ def _others(bench_dir: pathlib.Path, chosen: pathlib.Path) -> list[str]:
         if is_full_run(r):
             what.append(f"full run; iteration at batch {r['train']['iteration']['batch']} "
                         f"{r['train']['iteration']['median_s']:.2f} s")
+        elif r.get("train") and r["train"].get("iteration"):
+            it = r["train"]["iteration"]
+            original = report.original_iteration_s(r.get("machine", {}).get("cpu"))
+            against = (f", {original[1] / it['median_s']:.2f}x the original's {original[1]} s on this host class"
+                       if original else ", the original not measured on this host class")
+            what.append(f"iteration at batch {it['batch']} {it['median_s']:.2f} s{against}")
+            if r.get("matmul") and r["train"].get("step", {}).get("flops_per_s"):
+                st = r["train"]["step"]
+                what.append(f"train step at batch {st['batch']} {st['median_s']:.2f} s, "
+                            f"{100 * st['flops_per_s'] / r['matmul']['flops_per_s']:.0f}% of the matmul's FLOP/s "
+                            f"({r['matmul']['flops_per_s'] / 1e9:.0f} GFLOP/s); compiled temporaries "
+                            f"{st['memory']['temp'] / 2 ** 30:.2f} GiB")
+        if r.get("verdict"):  # an A/B file (experiments/bench/iteration_ab.py)
+            what.append(r["verdict"])
         elif r.get("scaling") and r["scaling"].get("proxy"):
             pts = r["scaling"]["proxy"]
             what.append(f"proxy planner N = {pts[0]['nodes']} → {pts[-1]['nodes']}: "
