@@ -22,7 +22,7 @@ setup: .venv/.stamp
 # so that a file's module fixtures compile once, the heaviest files first (the order set in
 # tests/conftest.py; `--no-loadscope-reorder` keeps xdist from reordering by test count).
 # `make test` leaves out the checks marked slow (the benchmark harness end to end and its
-# profilers, two of the four kill points of the fault injection and the killed results table,
+# profilers, three of the four kill points of the fault injection and the killed results table,
 # the batch compaction's equalities (off by default), a distributed kill-and-resume); `make
 # test-all` runs every test. `make test` is sized to finish within 10 minutes on a 2-core host.
 TEST_WORKERS ?= 2

@@ -80,7 +80,17 @@ def shared_data() -> pathlib.Path:
 # cache; seconds per file, `make test`'s selection): only the order depends on this list, never
 # what runs.
 HEAVIEST_FIRST = (
-    "test_faults.py",  # ~150 s (real kills of `egp train` subprocesses, each resumed)
+    "test_rollout_drivers.py",  # ~170 s
+    "test_faults.py",  # ~120 s (real kills of `egp train` subprocesses, each resumed)
+    "test_distributed.py",  # ~110 s (two processes)
+    "test_results.py",  # ~105 s
+    "test_rollout.py",  # ~75 s
+    "test_train.py",  # ~60 s
+    "test_evaluate.py",  # ~50 s
+    "test_parallel.py",  # ~40 s
+    "test_tensorboard.py",  # ~25 s
+    "test_bench.py",  # ~15 s
+)
     "test_results.py",  # ~100 s
     "test_distributed.py",  # ~95 s (two processes)
     "test_rollout_drivers.py",  # ~95 s

@@ -100,13 +100,14 @@ def reference(data_dir, tmp_path_factory) -> pathlib.Path:
 
 
 # (name, the faults of the killed attempts in order, each followed by a `--resume`)
-# `make test` kills inside a best save and, in one run, inside a latest save and then while the
-# resume cuts the log back; the other two points run in `make test-all` (about 50 s each).
+# `make test` kills inside a best save (and resumes); the other points run in `make test-all`
+# (about 50 s each: every attempt is an `egp train` process that compiles).
 KILLS = [
     pytest.param("while config.json is written", ["write:config.json"], marks=pytest.mark.slow),
     pytest.param("inside a latest save", ["save:checkpoints:2"], marks=pytest.mark.slow),
     ("inside a best save", ["save:checkpoints_best:1"]),
-    ("while the log is cut back on a resume", ["save:checkpoints:3", "write:metrics.jsonl"]),
+    pytest.param("while the log is cut back on a resume", ["save:checkpoints:3", "write:metrics.jsonl"],
+                 marks=pytest.mark.slow),
 ]
 
 

@@ -40,6 +40,9 @@ def test_the_results_overview_and_table_reports_are_what_the_records_give(tmp_pa
         expected = report.format_report(table, records, report.summarize(table, records))
         assert (RECORDS / name / "table.md").read_text() == expected, \
             f"docs/results/{name}/table.md is stale: run `python -m experiments.results --report`"
+    (out / "diagnostics").mkdir()
+    for f in (RECORDS / "diagnostics").glob("*.md"):  # the overview lists the diagnostics' pages
+        (out / "diagnostics" / f.name).write_bytes(f.read_bytes())
     overview.write_overview(out, readme=None)
     assert (out / "README.md").read_text() == (RECORDS / "README.md").read_text(), \
         "docs/results/README.md is stale: run `python -m experiments.results --report`"
