@@ -91,15 +91,6 @@ HEAVIEST_FIRST = (
     "test_tensorboard.py",  # ~25 s
     "test_bench.py",  # ~15 s
 )
-    "test_results.py",  # ~100 s
-    "test_distributed.py",  # ~95 s (two processes)
-    "test_rollout_drivers.py",  # ~95 s
-    "test_train.py",  # ~80 s
-    "test_evaluate.py",  # ~80 s
-    "test_rollout.py",  # ~65 s
-    "test_parallel.py",  # ~45 s
-    "test_bench.py",  # ~35 s
-)
 
 
 def pytest_collection_modifyitems(config, items):
