@@ -21,8 +21,9 @@ from egp_jax.env import synth
 from egp_jax import parallel
 from egp_jax.training import checkpoint, distributed, runs, tensorboard, train
 from egp_jax.training import state as state_lib
-from tests.test_parallel import adam_first_step, clipped_gradient, one_step, tiny
+from tests.test_parallel import assert_same_first_step, one_step, tiny
 from tests.test_tensorboard import assert_board_is_the_log
+from tests.test_train import leaves_equal
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 STEPS = 6
@@ -209,25 +210,7 @@ def test_two_process_step_equals_one_process_step(two_process):
     first, second = two_process["sides"]
     for a, b in zip([*first["params"], *first["mu"]], [*second["params"], *second["mu"]]):
         np.testing.assert_array_equal(a, b)
-    two = first
-    for a, b in zip(one["init"], two["init"]):
-        np.testing.assert_array_equal(a, b)
-    assert float(two["loss"]) == pytest.approx(one["loss"], rel=1e-5)
-    assert float(two["grad_norm"]) == pytest.approx(one["grad_norm"], rel=1e-5)
-    scale = max(float(np.max(np.abs(m))) for m in one["mu"])
-    for a, b in zip(one["mu"], two["mu"]):
-        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * scale)
-    optim = one["optim"]
-    for side in (one, two):
-        grads = clipped_gradient(side["mu"])
-        norm = float(np.sqrt(sum(np.sum(g ** 2) for g in grads)))
-        assert norm == pytest.approx(min(float(side["grad_norm"]), optim.grad_clip_norm), rel=1e-5)
-        for p, init, g in zip(side["params"], side["init"], grads):
-            np.testing.assert_allclose(p, adam_first_step(init, g, optim), rtol=2e-7, atol=2e-5 * optim.learning_rate)
-    for p1, p2, m in zip(one["params"], two["params"], one["mu"]):
-        clear = np.abs(m) > 1e-3 * scale
-        np.testing.assert_allclose(p2[clear], p1[clear], rtol=0, atol=1e-6)
-    assert max(float(np.max(np.abs(p - i))) for p, i in zip(one["params"], one["init"])) > 1e-4
+    assert_same_first_step(one, first)
 
 
 def run_config(data_dir: pathlib.Path, dataset) -> config_lib.Config:
@@ -243,14 +226,6 @@ def final_state(run_dir: pathlib.Path, cfg, dataset):
         return store.restore(STEPS, state_lib.fresh_train_state(cfg, dataset, parallel.make_mesh(1))).tree
     finally:
         store.close()
-
-
-def leaves_equal(a, b):
-    assert jax.tree.structure(a) == jax.tree.structure(b)
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
-        if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
-            x, y = jax.random.key_data(x), jax.random.key_data(y)
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def comparable(run_dir: pathlib.Path) -> list:

@@ -147,16 +147,25 @@ def test_eight_device_step_equals_one_device_step(steps):
     everywhere)."""
     one, eight = steps
     assert eight["devices"].tolist() == [8] and bool(eight["replicated"])
-    for a, b in zip(one["init"], eight["init"]):
+    assert_same_first_step(one, eight)
+
+
+
+def assert_same_first_step(one: dict, other: dict) -> None:
+    """One-device step `one` against `other` (another placement of the same step): the loss and
+    the clipped gradient (Adam's first moment) to float rounding, each side's parameters Adam's
+    first step from its own gradient, and the two sides' parameters where the gradient is
+    clearly non-zero (see `test_eight_device_step_equals_one_device_step`)."""
+    for a, b in zip(one["init"], other["init"]):
         np.testing.assert_array_equal(a, b)
-    assert float(eight["loss"]) == pytest.approx(one["loss"], rel=1e-5)
-    assert float(eight["grad_norm"]) == pytest.approx(one["grad_norm"], rel=1e-5)
+    assert float(other["loss"]) == pytest.approx(one["loss"], rel=1e-5)
+    assert float(other["grad_norm"]) == pytest.approx(one["grad_norm"], rel=1e-5)
     scale = max(float(np.max(np.abs(m))) for m in one["mu"])
-    for a, b in zip(one["mu"], eight["mu"]):
+    for a, b in zip(one["mu"], other["mu"]):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * scale)
     optim = one["optim"]
     assert optim.grad_clip_norm > 0
-    for side in (one, eight):
+    for side in (one, other):
         grads = clipped_gradient(side["mu"])
         # Clipping by the global norm: the gradient Adam saw has norm min(|raw gradient|, clip)
         # (the raw norm was 1.25 here on 2026-12-21, so the clip of 1.0 acts).
@@ -167,9 +176,9 @@ def test_eight_device_step_equals_one_device_step(steps):
             # correction 1 - 0.999 is 1.3e-5 off in float32: 7e-6 of a step).
             np.testing.assert_allclose(p, adam_first_step(init, g, optim), rtol=2e-7,
                                        atol=2e-5 * optim.learning_rate)
-    for p1, p8, m in zip(one["params"], eight["params"], one["mu"]):
+    for p1, p_other, m in zip(one["params"], other["params"], one["mu"]):
         clear = np.abs(m) > 1e-3 * scale
-        np.testing.assert_allclose(p8[clear], p1[clear], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(p_other[clear], p1[clear], rtol=0, atol=1e-6)
     # The update moved the parameters, so the comparison above is not of two copies of init.
     moved = max(float(np.max(np.abs(p - i))) for p, i in zip(one["params"], one["init"]))
     assert moved > 1e-4

@@ -223,7 +223,7 @@ def test_final_submission_scores_as_reported(full_run):
     assert out["final"]["val_unseen"] == reported
 
 
-def _leaves_equal(a, b):
+def leaves_equal(a, b):
     assert jax.tree.structure(a) == jax.tree.structure(b)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
@@ -248,7 +248,7 @@ def test_resume_reaches_the_uninterrupted_parameters(full_run, data_dir, tmp_pat
     train.train(tiny_config(data_dir, num_iterations=STEPS // 2), run_dir=half, progress=False)
     resumed = train.train(tiny_config(data_dir), run_dir=half, resume=True, progress=False)
     assert resumed["steps_run"] == STEPS // 2
-    _leaves_equal(resumed["train_state"], out["train_state"])
+    leaves_equal(resumed["train_state"], out["train_state"])
     assert _comparable(_events(half)) == _comparable(_events(run_dir))  # the same seed, the same metrics
 
 
@@ -285,7 +285,7 @@ def test_killed_run_resumes_past_a_partial_checkpoint(full_run, data_dir, tmp_pa
     with pytest.warns(checkpoint.CheckpointWarning, match=r"checkpoints/6"):
         resumed = train.train(tiny_config(data_dir), run_dir=killed, resume=True, progress=False)
     assert resumed["steps_run"] == STEPS - 4
-    _leaves_equal(resumed["train_state"], out["train_state"])
+    leaves_equal(resumed["train_state"], out["train_state"])
     assert _comparable(_events(killed)) == _comparable(_events(run_dir))
 
 
