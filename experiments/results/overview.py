@@ -27,7 +27,7 @@ __all__ = ["BEGIN", "END", "README_TABLES", "REPORTED_TABLES", "at_a_glance", "r
 BEGIN = "<!-- results-at-a-glance:start -->"
 END = "<!-- results-at-a-glance:end -->"
 # The tables of the overview, in reading order (the runner's own test table is left out).
-REPORTED_TABLES = ("main", "r2r_novision", "r4r_novision", "ablations", "real_features")
+REPORTED_TABLES = ("main", "r2r_novision", "r4r_novision", "ablations", "synth_novision", "real_features")
 SCALES = {key: scale for _, key, scale in METRICS}
 NAMES = {key: col for col, key, _ in METRICS}
 
@@ -151,9 +151,10 @@ def _table_section(table: Table, record_root: pathlib.Path) -> list[str]:
     findings = record_root / table.name / FINDINGS_FILE
     if findings.is_file():
         lines += ["Findings:", "", findings.read_text().strip(), ""]
-    lines += [f"![{table.name}]({table.name}/{table.name}.png)", ""]
-    if any(r.trained for r in table.rows):
-        lines += [f"![{table.name} curves]({table.name}/{table.name}_curves.png)", ""]
+    if any(rows[r.name]["seeds"] for r in table.rows):  # the pictures are drawn once a seed is recorded
+        lines += [f"![{table.name}]({table.name}/{table.name}.png)", ""]
+        if any(r.trained for r in table.rows):
+            lines += [f"![{table.name} curves]({table.name}/{table.name}_curves.png)", ""]
     return lines
 
 

@@ -184,6 +184,27 @@ TABLES: dict[str, Table] = {
         data_note=("the embedded benchmark, `data/synth` (seed 0, size default); the local baseline and the default "
                    "EGP rows are the main table's runs; the paper's numbers are its R2R val_unseen SR"),
     ),
+    # Issue 38's reading against real R2R: the r2r_novision runs see no images, the embedded
+    # benchmark's do. The same three agents on the embedded benchmark without image features
+    # (angle features only, as on real R2R) tell whether message passing matters there once the
+    # view no longer says where to go.
+    "synth_novision": Table(
+        name="synth_novision",
+        title="The planning ablation on the embedded benchmark without image features",
+        rows=(
+            Row("random", "random agent", reference="random"),
+            Row("synth_local", "local baseline, no vision", config="synth_local", budget=Budget(4000, 16000),
+                paper="SR 43 (Table 1)"),
+            Row("synth", "EGP, no vision", config="synth", budget=Budget(3000, 9000), paper="SR 52 (Table 1)"),
+            Row("synth_mp0_channels1", "EGP, no vision, no message passing, 1 channel", config="synth_mp0_channels1",
+                budget=Budget(3000, 9000), paper="SR 42", versus="synth"),
+        ),
+        baseline="synth_local",
+        overrides=("data.features=none",),
+        data_note=("the embedded benchmark, `data/synth` (seed 0, size default), angle features only "
+                   "(`features=none`), as the r2r_novision runs; the paper's numbers are its R2R val_unseen SR, "
+                   "with vision"),
+    ),
     # The runner's own test table (tests/test_results.py): two rows, one seed, a few steps.
     "tiny": Table(
         name="tiny",
