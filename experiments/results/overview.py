@@ -107,7 +107,8 @@ README_TABLES = ("main", "r2r_novision", "r4r_novision")
 def readme_block(record_root: str | pathlib.Path = "docs/results") -> str:
     """The README's generated block, markers included: `at_a_glance` of `README_TABLES`."""
     return (f"{BEGIN}\n{at_a_glance(record_root, README_TABLES)}\nThe paper's Table 3 on the embedded benchmark "
-            "(`ablations`) and the feature-path check (`real_features`): [docs/results/README.md]"
+            "(`ablations`), the planning ablation there without image features (`synth_novision`) and the "
+            "feature-path check (`real_features`): [docs/results/README.md]"
             f"(docs/results/README.md).\n{END}")
 
 
