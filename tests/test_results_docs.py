@@ -48,6 +48,24 @@ def test_the_results_overview_and_table_reports_are_what_the_records_give(tmp_pa
         "docs/results/README.md is stale: run `python -m experiments.results --report`"
 
 
+def test_the_overview_links_a_tables_pictures_only_once_a_seed_is_recorded(tmp_path):
+    """The pictures are drawn with the first record (`report.write_report`): a table without
+    one has its rows listed as 0 of N and no link to a picture that does not exist."""
+    out = tmp_path / "results"
+    for name in ("main", "synth_novision"):
+        (out / name).mkdir(parents=True)
+    (out / "main" / "results.json").write_bytes((RECORDS / "main" / "results.json").read_bytes())
+    table = get_table("synth_novision")
+    empty = Records(table, [out / table.name / "results.json"])
+    report.write_report(table, empty, [out / table.name])
+    empty.save()
+    assert not list((out / table.name).glob("*.png"))
+    text = overview.write_overview(out, tables=("main", "synth_novision"), readme=None).read_text()
+    assert "![main](main/main.png)" in text and "![main curves](main/main_curves.png)" in text
+    assert "synth_novision.png" not in text and "synth_novision_curves.png" not in text
+    assert "| EGP, no vision | 0 of 3 |" in text
+
+
 @pytest.mark.parametrize("name", overview.REPORTED_TABLES)
 def test_a_findings_paragraph_quotes_only_numbers_its_report_holds(name):
     findings = RECORDS / name / report.FINDINGS_FILE
