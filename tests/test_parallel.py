@@ -150,7 +150,6 @@ def test_eight_device_step_equals_one_device_step(steps):
     assert_same_first_step(one, eight)
 
 
-
 def assert_same_first_step(one: dict, other: dict) -> None:
     """One-device step `one` against `other` (another placement of the same step): the loss and
     the clipped gradient (Adam's first moment) to float rounding, each side's parameters Adam's
