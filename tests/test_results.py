@@ -84,6 +84,9 @@ def test_unknown_tables_and_rows_are_refused_with_the_valid_names(capsys):
     with pytest.raises(SystemExit):
         results.main(["mian"])
     assert "valid: " in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        results.main(["tiny", "--retrain"])
+    assert "pass it with --jumps-off" in capsys.readouterr().err
     with pytest.raises(ValueError, match="rows: random, tiny"):
         results.get_table("tiny").row("egp")
 
@@ -382,6 +385,37 @@ def test_the_jumps_off_diagnostic_adds_to_the_records_and_the_report(finished, d
     assert "jumps disabled at test time" in (tmp_path / "docs" / "tiny" / "table.md").read_text()
     assert "random" not in {k.split("/")[0] for k, r in json.loads(
         (tmp_path / "docs" / "tiny" / "results.json").read_text())["seeds"].items() if "jumps_off" in r}
+
+
+def test_a_seed_whose_run_folder_is_gone_is_skipped_or_trained_afresh_for_the_jumps_off_diagnostic(
+        finished, data_dir, tmp_path, capsys):
+    """Without its run folder a seed's diagnostic is skipped, said so; with `retrain` the seed is
+    trained again with its record's config into `retrained/`, and its record keeps its own numbers
+    and gains the fresh checkpoint's, with jumps and without."""
+    import shutil
+
+    base, _ = finished
+    shutil.copytree(base / "docs", tmp_path / "docs")  # the records only: no run folders
+    table = results.get_table("tiny")
+    kwargs = dict(out=tmp_path / "runs", record=tmp_path / "docs", data_dir=str(data_dir), progress=False,
+                  jumps_off=True, measure="never")
+    results.run_table(table, **kwargs)
+    assert "jumps-off diagnostic skipped (--retrain trains it afresh)" in capsys.readouterr().err
+    path = tmp_path / "docs" / "tiny" / "results.json"
+    assert "jumps_off" not in json.loads(path.read_text())["seeds"]["tiny/seed0"]
+    results.run_table(table, retrain=True, **kwargs)
+    record = json.loads(path.read_text())["seeds"]["tiny/seed0"]
+    reference = json.loads((base / "docs" / "tiny" / "results.json").read_text())["seeds"]["tiny/seed0"]
+    assert record["eval"] == reference["eval"] and record["curve"] == reference["curve"]
+    assert record["jumps_off_retrained"] == {"run": "retrained/tiny/seed0", "best_step": 8, "iterations": 8,
+                                             "converged": False}
+    assert (tmp_path / "runs" / "tiny" / "retrained" / "tiny" / "seed0" / "checkpoints_best").is_dir()
+    # Same code, data and seed on one machine: the fresh run repeats the recorded one.
+    assert record["jumps_off_with"] == reference["eval"]
+    for split in ("val_seen", "val_unseen"):
+        assert record["jumps_off"][split]["decisions"]["jump_share_of_moves"] == 0.0
+    table_md = (tmp_path / "docs" / "tiny" / "table.md").read_text()
+    assert "seed 0 trained afresh for this diagnostic" in table_md and "best at step 8 (record 8)" in table_md
 
 
 def test_step_times_pair_every_row_with_the_reference(finished, data_dir):

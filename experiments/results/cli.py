@@ -30,6 +30,9 @@ def main(argv: list[str] | None = None) -> None:
                         help="comma-separated seed indices to run (e.g. '1' beside another process running '0')")
     parser.add_argument("--jumps-off", action="store_true",
                         help="also evaluate every recorded EGP seed with its graph jumps disabled (a diagnostic)")
+    parser.add_argument("--retrain", action="store_true",
+                        help="with --jumps-off: train a recorded seed whose run folder is gone afresh for it "
+                             "(its record keeps its own numbers)")
     parser.add_argument("--data", default=None, help="the data folder instead of the table's")
     parser.add_argument("--report", action="store_true", help="train nothing; rebuild the report")
     parser.add_argument("--measure", choices=["auto", "always", "never"], default="auto")
@@ -37,6 +40,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.table is None and not args.report:
         parser.error("name a table (or pass --report alone to rebuild every table's report)")
+    if args.retrain and not args.jumps_off:
+        parser.error("--retrain trains seeds for the jumps-off diagnostic: pass it with --jumps-off")
     try:
         tables = [get_table(args.table)] if args.table else [get_table(n) for n in REPORTED_TABLES]
         only_seeds = [int(s) for s in args.only_seeds.split(",")] if args.only_seeds else None
@@ -47,7 +52,8 @@ def main(argv: list[str] | None = None) -> None:
     for table in tables:
         run_table(table, out=args.out, record=record, only=args.only.split(",") if args.only else None,
                   seeds=args.seeds, data_dir=args.data, report_only=args.report, measure=args.measure,
-                  progress=not args.quiet, only_seeds=only_seeds, jumps_off=args.jumps_off)
+                  progress=not args.quiet, only_seeds=only_seeds, jumps_off=args.jumps_off,
+                  retrain=args.retrain)
     if record is not None and args.data is None and all(t.name in REPORTED_TABLES for t in tables):
         overview = write_overview(record, readme="README.md" if record == DEFAULT_RECORD else None)
         print(f"wrote {overview}", file=sys.stderr)

@@ -17,7 +17,7 @@ __all__ = ["run_table"]
 def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, only: list[str] | None = None,
               seeds: int | None = None, data_dir: str | None = None, report_only: bool = False,
               measure: str = "auto", progress: bool = True, only_seeds: list[int] | None = None,
-              jumps_off: bool = False) -> dict:
+              jumps_off: bool = False, retrain: bool = False) -> dict:
     """Trains and evaluates every unfinished (row, seed) of `table`, then writes the report.
 
     Args:
@@ -31,6 +31,8 @@ def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, o
       report_only: train nothing, rebuild the report from the records.
       measure: "auto" measures step times once every trained row is complete and none are
         recorded; "always" re-measures; "never" skips.
+      jumps_off: also run the jumps-off diagnostic on every recorded EGP seed (`diagnose_jumps_off`);
+        with `retrain`, a seed whose run folder is gone is trained afresh for it.
     """
     if seeds is not None:
         table = dataclasses.replace(table, rows=tuple(dataclasses.replace(r, seeds=seeds) for r in table.rows))
@@ -77,7 +79,7 @@ def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, o
             if rec is not None and owner is not table and records.get(row, seed, fp) != rec:
                 records.put(row, seed, rec)  # a copy, so that this table's records stand alone
     if jumps_off:
-        diagnose_jumps_off(table, records, out, data_dir, progress)
+        diagnose_jumps_off(table, records, out, data_dir, progress, retrain=retrain)
     trained = [r for r in table.rows if r.trained]
     complete = all(owner_of(r)[2].get(owner_of(r)[1], s, row_fingerprint(*owner_of(r)[:2], s, data_dir)) is not None
                    for r in trained for s in range(r.seeds))

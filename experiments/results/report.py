@@ -56,6 +56,10 @@ def _fmt(mean: float, sd: float, digits: int = 1) -> str:
     return f"{mean:.{digits}f} ± {sd:.{digits}f}"
 
 
+def _num(value: float | None, scale: float) -> str:
+    return "-" if value is None or np.isnan(value) else f"{value * scale:.1f}"
+
+
 def _metric_stats(items: list, splits: Iterable[str], metrics_of: Callable[[Any, str], dict]) -> dict:
     """`{split: {metric: (mean, sd)}}` over `items`, `metrics_of(item, split)` giving one item's metrics."""
     return {split: {key: _stats([metrics_of(item, split).get(key) for item in items]) for _, key, _ in METRICS}
@@ -106,11 +110,20 @@ def summarize(table: Table, records: Records) -> dict:
             out["step_seconds"] = step_times.seconds(row.name)
         off = [r for r in seeds if r.jumps_off is not None]
         if off:
+            # A seed retrained for the diagnostic is read within its fresh checkpoint, with and without jumps.
             out["jumps_off"] = {
                 "seeds": [r.seed for r in off],
-                "with": _metric_stats(off, table.splits, lambda r, split: r.eval[split].metrics),
+                "with": _metric_stats(off, table.splits,
+                                      lambda r, split: (r.jumps_off_with or r.eval)[split].metrics),
                 "without": _metric_stats(off, table.splits, lambda r, split: r.jumps_off[split].metrics),
             }
+            retrained = [r for r in off if r.jumps_off_with is not None]
+            if retrained:
+                out["jumps_off"]["retrained"] = [
+                    {"seed": r.seed, "best_step": r.jumps_off_retrained["best_step"], "record_best_step": r.best_step,
+                     "with": {k: r.jumps_off_with[table.score_split].metrics.get(k) for _, k, _ in METRICS},
+                     "record": {k: r.eval[table.score_split].metrics.get(k) for _, k, _ in METRICS}}
+                    for r in retrained]
     trained = [r for r in table.rows if r.trained and "step_seconds" in rows_out[r.name]]
     equal = None
     if trained and all(rows_out[r.name]["complete"] for r in trained):
@@ -358,6 +371,18 @@ def _jumps_off(rep: _Report) -> list[str]:
             diffs = [difference(o[k], w[k], s, len(d["seeds"])) for _, k, s in judged]
             lines.append(f"| {r.label} | {split} | " + " | ".join(cells) + " | " + " | ".join(diffs)
                          + f" | {len(d['seeds'])} |")
+    for r in off_rows:
+        again = rep.rows[r.name]["jumps_off"].get("retrained")
+        if not again:
+            continue
+        lines += ["", f"{r.label}: seed{'s' if len(again) > 1 else ''} {', '.join(str(a['seed']) for a in again)} "
+                  "trained afresh for this diagnostic (the run folders were gone; `--jumps-off --retrain`): their "
+                  "\"with jumps\" numbers are the fresh checkpoints', so each difference is within one checkpoint. "
+                  f"The fresh runs against the records ({rep.table.score_split}): "
+                  + "; ".join(f"seed {a['seed']} best at step {a['best_step']} (record {a['record_best_step']}), "
+                              + ", ".join(f"{c} {_num(a['with'][k], s)} ({_num(a['record'][k], s)})"
+                                          for c, k, s in judged)
+                              for a in again) + "."]
     return lines + [""]
 
 

@@ -24,7 +24,7 @@ from experiments.results.tables import METRICS, SCORE_SPLIT, Budget, Row, Table
 from experiments.steps import build_train_step
 
 __all__ = [
-    "CONVERGED_FRACTION", "JUMPS_OFF", "best_evaluation", "converged", "diagnose_jumps_off", "eval_curve",
+    "CONVERGED_FRACTION", "JUMPS_OFF", "RETRAINED_DIR", "best_evaluation", "converged", "diagnose_jumps_off", "eval_curve",
     "evaluate_best", "last_quarter_mean", "measure_step_times", "next_budget", "run_reference_seed",
     "run_trained_seed", "train_to_convergence",
 ]
@@ -160,14 +160,19 @@ def run_trained_seed(table: Table, row: Row, seed: int, out_dir: pathlib.Path, d
 
 
 JUMPS_OFF = {"max_jump_hops": 1}  # the diagnostic: the trained EGP agent, its jumps disabled at test time
+RETRAINED_DIR = "retrained"  # under a table's run folder: seeds trained afresh for the diagnostic
 
 
 def diagnose_jumps_off(table: Table, records: Records, out_dir: pathlib.Path, data_dir: str | None,
-                       progress: bool = True) -> int:
+                       progress: bool = True, retrain: bool = False) -> int:
     """Evaluates every recorded EGP seed's best checkpoint again with its global actions cut
     to the current node's neighbours (`rollout.max_jump_hops=1`: frontier nodes one hop away and
     STOP), and adds the result to the seed's record as `jumps_off`. What the planner's jumps are
-    worth to the trained agent; it needs the seed's run folder. Returns the seeds evaluated."""
+    worth to the trained agent; it needs the seed's run folder. A seed whose folder is gone is
+    skipped, or with `retrain` trained afresh (resumable) in `<out>/<table>/retrained/<row>/seed<s>`
+    with the record's config and budget: its record keeps its own numbers and gains the fresh
+    checkpoint's, with jumps (`jumps_off_with`) and without, so the diagnostic's difference is
+    always within one checkpoint. Returns the seeds evaluated."""
     done = 0
     for row in table.rows:
         if not row.trained or row.table is not None or presets.get(row.config).agent.policy is PolicyKind.LOCAL:
@@ -178,16 +183,30 @@ def diagnose_jumps_off(table: Table, records: Records, out_dir: pathlib.Path, da
             if rec is None or rec.jumps_off is not None:
                 continue
             run_dir = out_dir / table.name / row.name / f"seed{seed}"
+            fresh = None
             if not (run_dir / "checkpoints_best").is_dir():
-                print(f"[{table.name}] {row.name} seed {seed}: no run folder at {run_dir}, jumps-off diagnostic "
-                      "skipped", file=sys.stderr)
-                continue
+                if not retrain:
+                    print(f"[{table.name}] {row.name} seed {seed}: no run folder at {run_dir}, jumps-off diagnostic "
+                          "skipped (--retrain trains it afresh)", file=sys.stderr)
+                    continue
+                print(f"[{table.name}] {row.name} seed {seed}: no run folder at {run_dir}, training it afresh "
+                      "for the jumps-off diagnostic", file=sys.stderr)
+                fresh = run_trained_seed(table, row, seed, out_dir / table.name / RETRAINED_DIR, data_dir, progress)
+                run_dir = out_dir / table.name / RETRAINED_DIR / row.name / f"seed{seed}"
             print(f"[{table.name}] {row.name} seed {seed}: evaluating with jumps disabled", file=sys.stderr)
             best = evaluate_best(run_dir, table.splits, progress, rollout_overrides=JUMPS_OFF, tag="_jumps_off")
-            if best["step"] != rec.best_step:
-                raise RuntimeError(f"{run_dir}: best checkpoint is step {best['step']}, the record's {rec.best_step}")
-            records.put(row, seed, rec.replace(jumps_off=best["splits"], updated=timestamp(),
-                                               jumps_off_provenance=Provenance.now()))
+            expected = rec.best_step if fresh is None else fresh.best_step
+            if best["step"] != expected:
+                raise RuntimeError(f"{run_dir}: best checkpoint is step {best['step']}, the record's {expected}")
+            if fresh is None:
+                rec = rec.replace(jumps_off=best["splits"], updated=timestamp(), jumps_off_provenance=Provenance.now())
+            else:
+                rec = rec.replace(jumps_off=best["splits"], jumps_off_with=fresh.eval, updated=timestamp(),
+                                  jumps_off_provenance=fresh.provenance,
+                                  jumps_off_retrained={"run": f"{RETRAINED_DIR}/{row.name}/seed{seed}",
+                                                       "best_step": fresh.best_step, "iterations": fresh.iterations,
+                                                       "converged": fresh.converged})
+            records.put(row, seed, rec)
             done += 1
         if done > done_before:
             compiled.release_compiled_programs()  # the next row is another model

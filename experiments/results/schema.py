@@ -12,8 +12,10 @@ Shapes (JSON):
   "decisions"?}}`), `finished`, `machine`, `provenance`; a trained seed also `config`,
   `overrides`, `converged`, `iterations`, `best_step`, `train_seconds`, `compile_seconds`,
   `wall_seconds_this_call`, `curve` (`[{"step", "train_s", "eval": {split: {metric: value}}}]`),
-  and after the jumps-off diagnostic `jumps_off` (as `eval`), `jumps_off_provenance`, `updated`;
-  a reference agent's `reference`.
+  and after the jumps-off diagnostic `jumps_off` (as `eval`), `jumps_off_provenance`, `updated`
+  (for a seed trained afresh for the diagnostic, its run folder being gone, also `jumps_off_with`,
+  as `eval`: the fresh best checkpoint with its jumps, and `jumps_off_retrained`: `{"run",
+  "best_step", "iterations", "converged"}`); a reference agent's `reference`.
 * step times: `rows` (`{row: {"median_s", "min_s", "max_s", "ratio"}}`), `reference`,
   `steps_per_round`, `rounds`, `measured`, `machine`, `load_average`, `provenance`.
 * the file: `table`, `version`, `seeds` (`{"<row>/seed<s>": record}`), `superseded`
@@ -129,7 +131,8 @@ class SplitResult:
 
 _SEED_FIELDS = ("row", "seed", "fingerprint", "eval", "finished", "machine", "provenance", "reference", "config",
                 "overrides", "converged", "iterations", "best_step", "train_seconds", "compile_seconds",
-                "wall_seconds_this_call", "curve", "jumps_off", "jumps_off_provenance", "updated")
+                "wall_seconds_this_call", "curve", "jumps_off", "jumps_off_provenance", "jumps_off_with",
+                "jumps_off_retrained", "updated")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,6 +159,8 @@ class SeedRecord:
     curve: tuple[dict, ...] = ()
     jumps_off: dict[str, SplitResult] | None = None
     jumps_off_provenance: Provenance | None = None
+    jumps_off_with: dict[str, SplitResult] | None = None  # a retrained seed's checkpoint with its jumps
+    jumps_off_retrained: dict | None = None  # that retrained run: run, best_step, iterations, converged
     updated: str | None = None
     extra: dict = dataclasses.field(default_factory=dict)
 
@@ -193,6 +198,9 @@ class SeedRecord:
             jumps_off=splits(data.get("jumps_off")),
             jumps_off_provenance=(None if data.get("jumps_off_provenance") is None
                                   else Provenance.from_dict(data["jumps_off_provenance"], machine)),
+            jumps_off_with=splits(data.get("jumps_off_with")),
+            jumps_off_retrained=(None if data.get("jumps_off_retrained") is None
+                                 else dict(data["jumps_off_retrained"])),
             updated=data.get("updated"), extra={k: v for k, v in data.items() if k not in _SEED_FIELDS})
 
     def to_dict(self) -> dict:
@@ -210,6 +218,10 @@ class SeedRecord:
             out["jumps_off"] = {s: v.to_dict() for s, v in self.jumps_off.items()}
         if self.jumps_off_provenance is not None:
             out["jumps_off_provenance"] = self.jumps_off_provenance.to_dict()
+        if self.jumps_off_with is not None:
+            out["jumps_off_with"] = {s: v.to_dict() for s, v in self.jumps_off_with.items()}
+        if self.jumps_off_retrained is not None:
+            out["jumps_off_retrained"] = dict(self.jumps_off_retrained)
         if self.updated is not None:
             out["updated"] = self.updated
         out.update(self.extra)
