@@ -415,7 +415,8 @@ def test_a_seed_whose_run_folder_is_gone_is_skipped_or_trained_afresh_for_the_ju
     for split in ("val_seen", "val_unseen"):
         assert record["jumps_off"][split]["decisions"]["jump_share_of_moves"] == 0.0
     table_md = (tmp_path / "docs" / "tiny" / "table.md").read_text()
-    assert "seed 0 trained afresh for this diagnostic" in table_md and "best at step 8 (record 8)" in table_md
+    assert "seed 0 was trained afresh for this diagnostic" in table_md
+    assert "best at step 8 (the record's 8)" in table_md
 
 
 def test_step_times_pair_every_row_with_the_reference(finished, data_dir):

@@ -375,12 +375,14 @@ def _jumps_off(rep: _Report) -> list[str]:
         again = rep.rows[r.name]["jumps_off"].get("retrained")
         if not again:
             continue
-        lines += ["", f"{r.label}: seed{'s' if len(again) > 1 else ''} {', '.join(str(a['seed']) for a in again)} "
-                  "trained afresh for this diagnostic (the run folders were gone; `--jumps-off --retrain`): their "
+        many = len(again) > 1
+        lines += ["", f"{r.label}: seed{'s' if many else ''} {', '.join(str(a['seed']) for a in again)} "
+                  f"{'were' if many else 'was'} trained afresh for this diagnostic, "
+                  f"{'their run folders' if many else 'its run folder'} gone (`--jumps-off --retrain`); the "
                   "\"with jumps\" numbers are the fresh checkpoints', so each difference is within one checkpoint. "
-                  f"The fresh runs against the records ({rep.table.score_split}): "
-                  + "; ".join(f"seed {a['seed']} best at step {a['best_step']} (record {a['record_best_step']}), "
-                              + ", ".join(f"{c} {_num(a['with'][k], s)} ({_num(a['record'][k], s)})"
+                  f"Fresh run against record ({rep.table.score_split}): "
+                  + "; ".join(f"seed {a['seed']} best at step {a['best_step']} (the record's {a['record_best_step']}), "
+                              + ", ".join(f"{c} {_num(a['with'][k], s)} (the record's {_num(a['record'][k], s)})"
                                           for c, k, s in judged)
                               for a in again) + "."]
     return lines + [""]
