@@ -130,3 +130,11 @@ def test_the_report_marks_a_row_whose_seeds_come_from_different_commits_and_read
     pick = summary["rows"]["tiny"]["val_seen_pick"]
     assert pick["steps"] == [4, 4] and pick["metrics"]["spl"][0] == pytest.approx(0.1)
     assert "## Picked on val_seen" in text
+
+
+def test_the_readme_block_shows_an_ablation_against_the_row_it_changes_only():
+    mp0 = "EGP, no message passing, 1 channel − "
+    block = overview.readme_block(RECORDS)
+    assert f"{mp0}`r2r_cpu` |" in block and f"{mp0}`r2r_cpu_local`" not in block
+    assert "EGP (r2r_cpu) − `r2r_cpu_local`" in block  # a row that ablates nothing: against the baseline
+    assert f"{mp0}`r2r_cpu_local`" in overview.at_a_glance(RECORDS)  # docs/results/README.md: both

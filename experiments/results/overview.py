@@ -61,8 +61,11 @@ def _best(rows: dict, name: str, split: str) -> dict | None:
     return None if conv is None else conv[split]
 
 
-def at_a_glance(record_root: str | pathlib.Path = "docs/results", tables: tuple[str, ...] = REPORTED_TABLES) -> str:
-    """The markdown table of every trained row against its table's baseline (see the module docstring)."""
+def at_a_glance(record_root: str | pathlib.Path = "docs/results", tables: tuple[str, ...] = REPORTED_TABLES,
+                ablations_against_baseline: bool = True) -> str:
+    """The markdown table of every trained row against its table's baseline (see the module
+    docstring); an ablation (a row with `versus`) also against the row it changes, and with
+    `ablations_against_baseline=False` only against that row (the README's shorter block)."""
     record_root = pathlib.Path(record_root)
     lines = ["Each trained row against its table's baseline on the split that picks checkpoints (val_unseen; "
              "`real_features`: val_seen), in points: the row's mean minus the baseline's, then the rule's verdict "
@@ -81,7 +84,8 @@ def at_a_glance(record_root: str | pathlib.Path = "docs/results", tables: tuple[
         base = table.baseline
         split = table.score_split
         keys = ["success_rate"] + ([] if select_metric(table) == "success_rate" else [select_metric(table)])
-        pairs = [(row, base) for row in table.rows if row.name != base and row.trained]
+        pairs = [(row, base) for row in table.rows if row.name != base and row.trained
+                 and (ablations_against_baseline or not row.versus)]
         pairs += [(row, row.versus) for row in table.rows if row.versus]  # ablations against what they ablate
         for row, ref in pairs:
             if not rows[row.name]["seeds"] or not rows[ref]["seeds"]:
@@ -106,7 +110,9 @@ README_TABLES = ("main", "r2r_novision", "r4r_novision")
 
 def readme_block(record_root: str | pathlib.Path = "docs/results") -> str:
     """The README's generated block, markers included: `at_a_glance` of `README_TABLES`."""
-    return (f"{BEGIN}\n{at_a_glance(record_root, README_TABLES)}\nThe paper's Table 3 on the embedded benchmark "
+    return (f"{BEGIN}\n{at_a_glance(record_root, README_TABLES, ablations_against_baseline=False)}\n"
+            "Here an ablation is shown against the row it changes only (against the baseline too in "
+            "docs/results/README.md). The paper's Table 3 on the embedded benchmark "
             "(`ablations`), the planning ablation there without image features (`synth_novision`) and the "
             "feature-path check (`real_features`): [docs/results/README.md]"
             f"(docs/results/README.md).\n{END}")
