@@ -195,18 +195,18 @@ def diagnose_jumps_off(table: Table, records: Records, out_dir: pathlib.Path, da
                 run_dir = out_dir / table.name / RETRAINED_DIR / row.name / f"seed{seed}"
             print(f"[{table.name}] {row.name} seed {seed}: evaluating with jumps disabled", file=sys.stderr)
             best = evaluate_best(run_dir, table.splits, progress, rollout_overrides=JUMPS_OFF, tag="_jumps_off")
-            expected = rec.best_step if fresh is None else fresh.best_step
+            expected = (rec if fresh is None else fresh).best_step
             if best["step"] != expected:
-                raise RuntimeError(f"{run_dir}: best checkpoint is step {best['step']}, the record's {expected}")
-            if fresh is None:
-                rec = rec.replace(jumps_off=best["splits"], updated=timestamp(), jumps_off_provenance=Provenance.now())
-            else:
-                rec = rec.replace(jumps_off=best["splits"], jumps_off_with=fresh.eval, updated=timestamp(),
-                                  jumps_off_provenance=fresh.provenance,
-                                  jumps_off_retrained={"run": f"{RETRAINED_DIR}/{row.name}/seed{seed}",
-                                                       "best_step": fresh.best_step, "iterations": fresh.iterations,
-                                                       "converged": fresh.converged})
-            records.put(row, seed, rec)
+                whose = "the record's" if fresh is None else "its training's"
+                raise RuntimeError(f"{run_dir}: best checkpoint is step {best['step']}, {whose} {expected}")
+            extra = {} if fresh is None else dict(
+                jumps_off_with=fresh.eval,
+                jumps_off_retrained={"run": run_dir.relative_to(out_dir / table.name).as_posix(),
+                                     "best_step": fresh.best_step, "iterations": fresh.iterations,
+                                     "converged": fresh.converged})
+            records.put(row, seed, rec.replace(jumps_off=best["splits"], updated=timestamp(), **extra,
+                                               jumps_off_provenance=(Provenance.now() if fresh is None
+                                                                     else fresh.provenance)))
             done += 1
         if done > done_before:
             compiled.release_compiled_programs()  # the next row is another model
