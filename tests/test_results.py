@@ -146,7 +146,7 @@ def test_a_table_finishes_and_writes_records_report_and_pictures(finished):
     after = [p["eval"]["val_unseen"]["spl"] for p in tiny["curve"] if p["step"] > 6]
     plateau = [line for line in table.splitlines() if line.startswith("| EGP (tiny) | ")
                and line.rstrip().endswith(f"| [{len(tiny['curve'])}] |")]
-    assert after and plateau and f"| {100 * sum(after) / len(after):.1f} ± 0.0 |" in plateau[0], table
+    assert after and plateau and f"| {100 * sum(after) / len(after):.1f} |" in plateau[0], table
     for name in ("tiny.png", "tiny_curves.png"):
         assert (base / "docs" / "tiny" / name).read_bytes()[:8] == PNG_SIGNATURE
 
@@ -226,7 +226,7 @@ def test_the_report_shows_how_often_top_k_dropped_the_next_reference_neighbour(f
     text = (tmp_path / "docs" / "tiny" / "table.md").read_text()
     assert "top-K left out the reference's next neighbour" in text
     row = [line for line in text.splitlines() if line.startswith("| EGP (tiny) | val_unseen |") and "12.5" in line]
-    assert row and row[0].rstrip().endswith("| 12.5 ± 0.0 |"), text
+    assert row and row[0].rstrip().endswith("| 12.5 |"), text
 
 
 def test_the_differences_judge_the_metrics_a_table_compares(finished, data_dir, tmp_path):

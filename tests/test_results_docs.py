@@ -132,6 +132,23 @@ def test_the_report_marks_a_row_whose_seeds_come_from_different_commits_and_read
     assert "## Picked on val_seen" in text
 
 
+def test_a_row_of_one_seed_shows_its_values_without_a_spread_and_names_the_commits_its_run_spans(tmp_path):
+    table = get_table("tiny")
+    table = dataclasses.replace(table, rows=tuple(dataclasses.replace(r, seeds=1) for r in table.rows))
+    rec = _v1_seed(commit="a" * 40)
+    rec["provenance"]["commits"] = ["a" * 40, "b" * 40]  # stopped on one commit, resumed on the next
+    rec["fingerprint"] = row_fingerprint(table, table.row("tiny"), 0, None)
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps({"table": "tiny", "version": 2, "seeds": {"tiny/seed0": rec}}))
+    records = Records(table, [path])
+    text = report.format_report(table, records, report.summarize(table, records))
+    rows = [line for line in text.splitlines() if line.startswith(f"| {table.row('tiny').label} | val_unseen |")]
+    assert rows and all("±" not in line for line in rows), rows  # one seed: no "± 0.0" that reads as no spread
+    assert "| 30.0 |" in rows[0] and "best at step 8 of [8]" in rows[0]
+    assert "**one seed's run spans commits**: aaaaaaaaaa, bbbbbbbbbb" in text
+    assert report.mean_sd(30.0, 1.5, seeds=2) == "30.0 ± 1.5" and report.mean_sd(30.0, 0.0, seeds=1) == "30.0"
+
+
 def test_the_readme_block_shows_an_ablation_against_the_row_it_changes_only():
     mp0 = "EGP, no message passing, 1 channel − "
     block = overview.readme_block(RECORDS)

@@ -18,7 +18,8 @@ import re
 from egp_jax import fileio
 from egp_jax.config import SELECT_METRICS
 from experiments.results.records import Records, select_metric
-from experiments.results.report import FINDINGS_FILE, PICK_SPLIT, commit_note, signed, summarize, verdict
+from experiments.results.report import (FINDINGS_FILE, PICK_SPLIT, commit_note, mean_sd, signed, summarize,
+                                          verdict)
 from experiments.results.tables import METRICS, Table, get_table
 
 __all__ = ["BEGIN", "END", "README_TABLES", "REPORTED_TABLES", "at_a_glance", "readme_block", "update_readme",
@@ -142,7 +143,8 @@ def _table_section(table: Table, record_root: pathlib.Path) -> list[str]:
              f"Command: `python -m experiments.results {table.name}`. Full report: [{table.name}/table.md]"
              f"({table.name}/table.md) (every split, the equal-time reading, the readings without selection, how the "
              "agents move, diagnostics, step times).", "",
-             f"At convergence, {split} (each seed's best checkpoint by {split} {SELECT_METRICS[metric]}; mean ± sd):", "",
+             f"At convergence, {split} (each seed's best checkpoint by {split} {SELECT_METRICS[metric]}; mean ± sd, "
+             "one seed's value alone):", "",
              "| row | seeds | " + " | ".join(c for c, _, _ in compared) + " | paper | code |",
              "|---|---|" + "---|" * len(compared) + "---|---|"]
     for row in table.rows:
@@ -150,8 +152,8 @@ def _table_section(table: Table, record_root: pathlib.Path) -> list[str]:
         if not r["seeds"]:
             lines.append(f"| {row.label} | 0 of {row.seeds} |" + " - |" * len(compared) + f" {row.paper} | |")
             continue
-        cells = [f"{r['at_convergence'][split][k][0] * s:.1f} ± {r['at_convergence'][split][k][1] * s:.1f}"
-                 for _, k, s in compared]
+        cells = [mean_sd(r["at_convergence"][split][k][0] * s, r["at_convergence"][split][k][1] * s,
+                         seeds=len(r["seeds"])) for _, k, s in compared]
         lines.append(f"| {row.label} | {len(r['seeds'])} of {row.seeds} | " + " | ".join(cells)
                      + f" | {row.paper} | {commit_note(rows, row.name)} |")
     lines.append("")

@@ -50,10 +50,11 @@ def _seeds(n: int) -> str:
     return "1 seed" if n == 1 else f"{n} seeds"
 
 
-def _fmt(mean: float, sd: float, digits: int = 1) -> str:
+def mean_sd(mean: float, sd: float, digits: int = 1, seeds: int = 2) -> str:
+    """`mean ± sd`; one seed has no spread, so its value stands alone."""
     if np.isnan(mean):
         return "-"
-    return f"{mean:.{digits}f} ± {sd:.{digits}f}"
+    return f"{mean:.{digits}f}" if seeds == 1 else f"{mean:.{digits}f} ± {sd:.{digits}f}"
 
 
 def _num(value: float | None, scale: float) -> str:
@@ -193,7 +194,8 @@ class _Report:
                 v = values(row.name, split)
                 if v is None:
                     continue
-                cells = [_fmt(v[k][0] * s, v[k][1] * s, 2 if s == 1.0 else 1) for _, k, s in self.cols]
+                n = len(self.rows[row.name]["seeds"])
+                cells = [mean_sd(v[k][0] * s, v[k][1] * s, 2 if s == 1.0 else 1, n) for _, k, s in self.cols]
                 lines.append(f"| {row.label} | {split} | " + " | ".join(cells) + f" | {extra(row.name)} |")
         return lines + [""]
 
@@ -202,7 +204,7 @@ def _header(rep: _Report) -> list[str]:
     t = rep.table
     lines = [f"# {t.name}: {t.title}", "",
              f"Data: {t.data_note}. Command: `python -m experiments.results {t.name}`. "
-             "Mean ± standard deviation over seeds (sample sd); SR, OSR, SPL, nDTW, SDTW, CLS in %, TL and NE in "
+             "Mean ± standard deviation over seeds (sample sd; a row of one seed shows its value alone); SR, OSR, SPL, nDTW, SDTW, CLS in %, TL and NE in "
              "metres. A difference is called one only beyond twice the larger seed sd.", ""]
     return lines
 
@@ -216,7 +218,8 @@ def _at_convergence(rep: _Report) -> list[str]:
         time_s = f", {r['best_step'][0] * t / 60:.1f} min to the best at {t:.3f} s/step" if t else ""
         conv_flags = "all converged" if all(r["converged"]) else f"converged: {r['converged']}"
         paper = f"; paper: {rep.table.row(name).paper}" if rep.table.row(name).paper else ""
-        return (f"{_seeds(len(r['seeds']))}{paper}; best at step {r['best_step'][0]:.0f} ± {r['best_step'][1]:.0f} of "
+        step = mean_sd(*r["best_step"], digits=0, seeds=len(r["seeds"]))
+        return (f"{_seeds(len(r['seeds']))}{paper}; best at step {step} of "
                 f"{r['iterations']}{time_s}; {conv_flags}")
 
     return rep.metrics_table(
@@ -297,7 +300,7 @@ def _reading_table(rep: _Report, key: str, title: str, intro: str, counts: Calla
     for r in picked:
         v = rep.rows[r.name][key]
         v = v.get("metrics", v)
-        cells = [_fmt(v[k][0] * s, v[k][1] * s) for _, k, s in rep.compared]
+        cells = [mean_sd(v[k][0] * s, v[k][1] * s, seeds=len(rep.rows[r.name]["seeds"])) for _, k, s in rep.compared]
         line = f"| {r.label} | " + " | ".join(cells) + f" | {counts(rep.rows[r.name])} |"
         if base_v:
             b = base_v.get("metrics", base_v)
@@ -344,8 +347,9 @@ def _movement(rep: _Report) -> list[str]:
     for r in dec_rows:
         for split in splits:
             d = rep.rows[r.name]["decisions"][split]
-            pct = lambda k: _fmt(d[k][0] * 100, d[k][1] * 100) if k in d else "-"  # noqa: E731
-            lines.append(f"| {r.label} | {split} | {_fmt(*d['decisions_per_episode'], digits=2)} | "
+            n = len(rep.rows[r.name]["seeds"])
+            pct = lambda k: mean_sd(d[k][0] * 100, d[k][1] * 100, seeds=n) if k in d else "-"  # noqa: E731
+            lines.append(f"| {r.label} | {split} | {mean_sd(*d['decisions_per_episode'], digits=2, seeds=n)} | "
                          f"{pct('jump_share_of_moves')} | {pct('backtrack_share_of_moves')} | "
                          f"{pct('episodes_with_jump')} | {pct('sr_with_jump')} | {pct('sr_without_jump')} |"
                          + (f" {pct('ranker_dropped_share')} |" if ranked else ""))
@@ -367,7 +371,9 @@ def _jumps_off(rep: _Report) -> list[str]:
         d = rep.rows[r.name]["jumps_off"]
         for split in rep.table.splits:
             w, o = d["with"][split], d["without"][split]
-            cells = [f"{_fmt(w[k][0] * s, w[k][1] * s)} | {_fmt(o[k][0] * s, o[k][1] * s)}" for _, k, s in rep.compared]
+            n = len(d["seeds"])
+            cells = [f"{mean_sd(w[k][0] * s, w[k][1] * s, seeds=n)} | {mean_sd(o[k][0] * s, o[k][1] * s, seeds=n)}"
+                     for _, k, s in rep.compared]
             diffs = [difference(o[k], w[k], s, len(d["seeds"])) for _, k, s in judged]
             lines.append(f"| {r.label} | {split} | " + " | ".join(cells) + " | " + " | ".join(diffs)
                          + f" | {len(d['seeds'])} |")
@@ -408,10 +414,12 @@ def _short(commit: str) -> str:
 
 
 def commit_note(rows: dict, name: str) -> str:
-    """The code a row's seeds were made by; "mixed" when they come from different commits."""
+    """The code a row's seeds were made by; flagged when more than one commit made them (different
+    seeds, or one seed resumed on later code)."""
     commits = rows[name].get("commits", [])
     if len(commits) > 1:
-        return f"**seeds from different commits**: {', '.join(_short(c) for c in commits)}"
+        who = "one seed's run spans commits" if len(rows[name]["seeds"]) == 1 else "seeds from different commits"
+        return f"**{who}**: {', '.join(_short(c) for c in commits)}"
     if commits == [UNKNOWN]:
         return "commit unknown (recorded before records named their code)"
     return f"commit {_short(commits[0])}" if commits else ""
