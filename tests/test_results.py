@@ -76,6 +76,10 @@ def test_a_difference_needs_twice_the_larger_spread():
     assert report.difference((0.60, 0.01), (0.50, 0.02), 100, 3).endswith(": difference")
     assert "no measurable" in report.difference((0.60, 0.06), (0.50, 0.02), 100, 3)
     assert "one seed" in report.difference((0.60, 0.0), (0.50, 0.0), 100, 1)
+    # One decimal would print -2.0 against a bound of 2.0; two show why it is called a difference.
+    assert report.difference((0.180, 0.0098), (0.2001, 0.0), 100, 3) == "-2.01 (2 sd: 1.96): difference"
+    assert report.difference((0.180, 0.0101), (0.1999, 0.0), 100, 3) == "-1.99 (2 sd: 2.02): no measurable difference"
+    assert report.signed(-0.004, 2) == "±0.00" and report.signed(0.04) == "±0.0" and report.signed(-0.06) == "-0.1"
 
 
 def test_unknown_tables_and_rows_are_refused_with_the_valid_names(capsys):

@@ -158,13 +158,15 @@ def difference(a: Stat, b: Stat, scale: float, num_seeds: int) -> str:
     delta, bound, words = verdict(a, b, scale, num_seeds)
     if bound is None:
         return f"{signed(delta)} ({words})"
-    return f"{signed(delta)} (2 sd: {bound:.1f}): {words}"
+    # Where one decimal would print the difference and the bound alike, two show which is larger.
+    digits = 2 if f"{abs(delta):.1f}" == f"{bound:.1f}" else 1
+    return f"{signed(delta, digits)} (2 sd: {bound:.{digits}f}): {words}"
 
 
-def signed(x: float) -> str:
-    """`x` to one decimal with its sign; a value that rounds to zero reads "±0.0"."""
-    text = f"{x:+.1f}"
-    return "±0.0" if text in ("+0.0", "-0.0") else text
+def signed(x: float, digits: int = 1) -> str:
+    """`x` to `digits` decimals with its sign; a value that rounds to zero reads "±0.0"."""
+    text = f"{x:+.{digits}f}"
+    return "±" + text[1:] if float(text) == 0 else text
 
 
 # ---------------------------------------------------------------------------------------------
