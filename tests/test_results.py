@@ -186,7 +186,9 @@ def test_report_only_rebuilds_the_report_without_measuring_or_training(finished,
     # Without `report_only` this call would measure the step times (the table is complete).
     results.run_table(results.get_table("tiny"), out=tmp_path / "runs", record=tmp_path / "docs",
                       data_dir=str(data_dir), progress=False, report_only=True)
-    assert "measuring step times" not in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "measuring step times" not in err and "recorded, skipped" not in err  # one line per table, not per seed
+    assert "[tiny] report rebuilt from 2 recorded seeds" in err, err
     assert "step_seconds" not in json.loads((tmp_path / "docs" / "tiny" / "results.json").read_text())
     assert "At convergence" in (tmp_path / "docs" / "tiny" / "table.md").read_text()
     assert not (tmp_path / "runs" / "tiny" / "tiny").exists()

@@ -74,7 +74,7 @@ def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, o
                 rec = (run_trained_seed(owner, owned, seed, out / owner.name, data_dir, progress) if row.trained
                        else run_reference_seed(owner, owned, seed, data_dir))
                 owner_records.put(owned, seed, rec)
-            elif rec is not None and owner is table:
+            elif rec is not None and owner is table and not report_only:
                 print(f"[{table.name}] {row.name} seed {seed}: recorded, skipped", file=sys.stderr)
             if rec is not None and owner is not table and records.get(row, seed, fp) != rec:
                 records.put(row, seed, rec)  # a copy, so that this table's records stand alone
@@ -90,6 +90,9 @@ def run_table(table: Table, *, out: pathlib.Path, record: pathlib.Path | None, o
         runs_of = [(owner_of(r)[0], owner_of(r)[1], out / owner_of(r)[0].name / r.name / "seed0") for r in trained]
         records.set_step_times(measure_step_times(runs_of, data_dir, reference=table.baseline))
     summary = write_report(table, records, dirs)
+    if report_only:
+        counted = sum(len(r["seeds"]) for r in summary["rows"].values())
+        print(f"[{table.name}] report rebuilt from {counted} recorded seeds", file=sys.stderr)
     if progress:
         print((dirs[-1] / "table.md").read_text())
     return summary
