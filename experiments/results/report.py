@@ -207,7 +207,8 @@ def _header(rep: _Report) -> list[str]:
     lines = [f"# {t.name}: {t.title}", "",
              f"Data: {t.data_note}. Command: `python -m experiments.results {t.name}`. "
              "Mean ± standard deviation over seeds (sample sd; a row of one seed shows its value alone); SR, OSR, "
-             "SPL, nDTW, SDTW, CLS in %, TL and NE in metres. A difference is called one only beyond twice the larger seed sd.", ""]
+             "SPL, nDTW, SDTW, CLS in %, TL and NE in metres. A difference is called one only beyond twice the "
+             "larger seed sd.", ""]
     return lines
 
 
