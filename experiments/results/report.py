@@ -184,8 +184,12 @@ class _Report:
         self.metric = select_metric(table)
         self.base = table.baseline
 
+    def seeds(self, name: str) -> int:
+        """How many seeds row `name` reports."""
+        return len(self.rows[name]["seeds"])
+
     def num_seeds(self, a: str, b: str) -> int:
-        return min(len(self.rows[a]["seeds"]), len(self.rows[b]["seeds"]))
+        return min(self.seeds(a), self.seeds(b))
 
     def metrics_table(self, title: str, values: Callable[[str, str], dict | None],
                       extra: Callable[[str], str]) -> list[str]:
@@ -196,8 +200,8 @@ class _Report:
                 v = values(row.name, split)
                 if v is None:
                     continue
-                n = len(self.rows[row.name]["seeds"])
-                cells = [mean_sd(v[k][0] * s, v[k][1] * s, 2 if s == 1.0 else 1, n) for _, k, s in self.cols]
+                cells = [mean_sd(v[k][0] * s, v[k][1] * s, 2 if s == 1.0 else 1, self.seeds(row.name))
+                         for _, k, s in self.cols]
                 lines.append(f"| {row.label} | {split} | " + " | ".join(cells) + f" | {extra(row.name)} |")
         return lines + [""]
 
@@ -221,7 +225,7 @@ def _at_convergence(rep: _Report) -> list[str]:
         time_s = f", {r['best_step'][0] * t / 60:.1f} min to the best at {t:.3f} s/step" if t else ""
         conv_flags = "all converged" if all(r["converged"]) else f"converged: {r['converged']}"
         paper = f"; paper: {rep.table.row(name).paper}" if rep.table.row(name).paper else ""
-        step = mean_sd(*r["best_step"], digits=0, seeds=len(r["seeds"]))
+        step = mean_sd(*r["best_step"], digits=0, seeds=rep.seeds(name))
         return (f"{_seeds(len(r['seeds']))}{paper}; best at step {step} of "
                 f"{r['iterations']}{time_s}; {conv_flags}")
 
@@ -303,7 +307,7 @@ def _reading_table(rep: _Report, key: str, title: str, intro: str, counts: Calla
     for r in picked:
         v = rep.rows[r.name][key]
         v = v.get("metrics", v)
-        cells = [mean_sd(v[k][0] * s, v[k][1] * s, seeds=len(rep.rows[r.name]["seeds"])) for _, k, s in rep.compared]
+        cells = [mean_sd(v[k][0] * s, v[k][1] * s, seeds=rep.seeds(r.name)) for _, k, s in rep.compared]
         line = f"| {r.label} | " + " | ".join(cells) + f" | {counts(rep.rows[r.name])} |"
         if base_v:
             b = base_v.get("metrics", base_v)
@@ -350,7 +354,7 @@ def _movement(rep: _Report) -> list[str]:
     for r in dec_rows:
         for split in splits:
             d = rep.rows[r.name]["decisions"][split]
-            n = len(rep.rows[r.name]["seeds"])
+            n = rep.seeds(r.name)
             pct = lambda k: mean_sd(d[k][0] * 100, d[k][1] * 100, seeds=n) if k in d else "-"  # noqa: E731
             lines.append(f"| {r.label} | {split} | {mean_sd(*d['decisions_per_episode'], digits=2, seeds=n)} | "
                          f"{pct('jump_share_of_moves')} | {pct('backtrack_share_of_moves')} | "
