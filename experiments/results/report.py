@@ -220,13 +220,13 @@ def _at_convergence(rep: _Report) -> list[str]:
     def extra(name: str) -> str:
         r = rep.rows[name]
         if "best_step" not in r:
-            return _seeds(len(r["seeds"]))
+            return _seeds(rep.seeds(name))
         t = r.get("step_seconds")
         time_s = f", {r['best_step'][0] * t / 60:.1f} min to the best at {t:.3f} s/step" if t else ""
         conv_flags = "all converged" if all(r["converged"]) else f"converged: {r['converged']}"
         paper = f"; paper: {rep.table.row(name).paper}" if rep.table.row(name).paper else ""
         step = mean_sd(*r["best_step"], digits=0, seeds=rep.seeds(name))
-        return (f"{_seeds(len(r['seeds']))}{paper}; best at step {step} of "
+        return (f"{_seeds(rep.seeds(name))}{paper}; best at step {step} of "
                 f"{r['iterations']}{time_s}; {conv_flags}")
 
     return rep.metrics_table(
@@ -381,9 +381,9 @@ def _jumps_off(rep: _Report) -> list[str]:
             n = len(d["seeds"])
             cells = [f"{mean_sd(w[k][0] * s, w[k][1] * s, seeds=n)} | {mean_sd(o[k][0] * s, o[k][1] * s, seeds=n)}"
                      for _, k, s in rep.compared]
-            diffs = [difference(o[k], w[k], s, len(d["seeds"])) for _, k, s in judged]
+            diffs = [difference(o[k], w[k], s, n) for _, k, s in judged]
             lines.append(f"| {r.label} | {split} | " + " | ".join(cells) + " | " + " | ".join(diffs)
-                         + f" | {len(d['seeds'])} |")
+                         + f" | {n} |")
     for r in off_rows:
         again = rep.rows[r.name]["jumps_off"].get("retrained")
         if not again:
